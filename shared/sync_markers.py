@@ -85,3 +85,29 @@ def render_marker(marker_id: int, size_px: int, dictionary: str = SYNC_DICTIONAR
     off = (size_px - module * 6) // 2
     out[off : off + module * 6, off : off + module * 6] = marker
     return out
+
+
+@dataclass(frozen=True)
+class SyncScreen:
+    """What a sync screen shows over session time: schedules played from given start times.
+
+    Used by synthetic sources and the synthetic GoPro clip so both film the same screen.
+    """
+
+    windows: tuple[tuple[int, MarkerSchedule], ...]  # (session-clock start ns, schedule)
+
+    def marker_at(self, t_ns: int) -> int | None:
+        for start_ns, schedule in self.windows:
+            marker = schedule.marker_at(t_ns - start_ns)
+            if marker is not None:
+                return marker
+        return None
+
+    def changes_between(self, t0_ns: int, t1_ns: int) -> list[tuple[int, int]]:
+        """(session time, new id) of every change in [t0, t1): for rendering blended exposures."""
+        out = []
+        for start_ns, schedule in self.windows:
+            for c, marker in zip(schedule.change_ns, schedule.ids, strict=True):
+                if t0_ns <= start_ns + c < t1_ns:
+                    out.append((start_ns + c, marker))
+        return sorted(out)
