@@ -1,0 +1,1 @@
+"""Pipeline stages: each a function from a session's files to derived files."""
