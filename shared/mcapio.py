@@ -329,7 +329,11 @@ def repair_segment(path: Path) -> SalvageReport | None:
     if is_complete(path):
         return None
     tmp = path.with_name(f".{path.name}.repair")
-    report = salvage(path, tmp)
+    try:
+        report = salvage(path, tmp)
+    except BaseException:
+        tmp.unlink(missing_ok=True)  # e.g. not an MCAP file: leave only the original
+        raise
     backup = path.with_name(path.name + ".damaged")
     os.replace(path, backup)
     os.replace(tmp, path)

@@ -1,0 +1,159 @@
+"""`vitamin-device`: record | status | recover | cameras | schema."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+from typing import NoReturn
+
+import typer
+from pydantic import ValidationError
+from rich.console import Console
+from rich.progress import Progress, SpinnerColumn, TextColumn
+
+from device.config import ConfigError, DeviceConfig, load_config
+from shared.manifest import MANIFEST_NAME, manifest_json_schema
+from shared.mcapio import SegmentError, repair_segment
+
+app = typer.Typer(
+    help="ViTaMIn recorder on the Raspberry Pi.", no_args_is_help=True, add_completion=False
+)
+err = Console(stderr=True)
+
+CONFIG_OPTION = typer.Option(
+    None,
+    "--config",
+    "-c",
+    help="TOML file (default $VITAMIN_DEVICE_CONFIG or /etc/vitamin/device.toml)",
+)
+
+
+def _fail(message: str, code: int = 1) -> NoReturn:
+    err.print(f"[red]error:[/red] {message}", highlight=False, soft_wrap=True)
+    raise typer.Exit(code)
+
+
+def _one_line(exc: BaseException) -> str:
+    if isinstance(exc, ValidationError):
+        e = exc.errors()[0]
+        return f"{'.'.join(map(str, e['loc']))}: {e['msg']}"
+    return (str(exc).splitlines() or [type(exc).__name__])[0]
+
+
+def _config(path: Path | None) -> DeviceConfig:
+    try:
+        return load_config(path)
+    except ConfigError as exc:
+        _fail(str(exc))
+
+
+@app.command()
+def record(config: Path | None = CONFIG_OPTION) -> None:
+    """Run the recorder daemon (systemd Type=notify)."""
+    from device.daemon import run_daemon
+
+    raise typer.Exit(run_daemon(_config(config)))
+
+
+@app.command()
+def status(config: Path | None = CONFIG_OPTION) -> None:
+    """Print the running recorder's state as JSON (exit 1 when it is not running)."""
+    from device.status import read_status
+
+    cfg = _config(config)
+    current = read_status(cfg.status_path)
+    if current is None:
+        free = shutil.disk_usage(cfg.data_dir).free if cfg.data_dir.exists() else None
+        typer.echo(
+            json.dumps(
+                {"running": False, "status_file": str(cfg.status_path), "free_bytes": free},
+                indent=2,
+            )
+        )
+        raise typer.Exit(1)
+    typer.echo(current.model_dump_json(indent=2))
+    raise typer.Exit(0 if current.running else 1)
+
+
+@app.command()
+def recover(
+    path: Path = typer.Argument(..., help="a session folder, a data folder, or one .mcap segment"),
+) -> None:
+    """Repair segments cut short by a crash and close unfinished sessions."""
+    from device.recovery import recover_session, unfinished_sessions
+
+    if not path.exists():
+        _fail(f"{path} does not exist")
+    if path.is_file():
+        try:
+            report = repair_segment(path)
+        except (SegmentError, OSError) as exc:
+            _fail(f"{path}: {_one_line(exc)}")
+        typer.echo(
+            json.dumps(
+                {
+                    "file": str(path),
+                    "repaired": report is not None,
+                    "messages": report.messages if report else None,
+                }
+            )
+        )
+        return
+    sessions = [path] if (path / MANIFEST_NAME).exists() else unfinished_sessions(path)
+    if not sessions:
+        err.print(f"nothing to recover in {path}")
+        return
+    failures = []
+    with Progress(
+        SpinnerColumn(), TextColumn("{task.description}"), console=err, transient=True
+    ) as progress:
+        task = progress.add_task("recovering", total=len(sessions))
+        for session_dir in sessions:
+            progress.update(task, description=f"recovering {session_dir.name}")
+            try:
+                typer.echo(recover_session(session_dir).model_dump_json())
+            except (SegmentError, ValidationError, ValueError, OSError) as exc:
+                failures.append(f"{session_dir.name}: {_one_line(exc)}")
+            progress.advance(task)
+    if failures:
+        _fail("; ".join(failures))
+
+
+@app.command()
+def cameras(
+    write_config: Path | None = typer.Option(
+        None, "--write-config", help="write a config skeleton"
+    ),
+    as_json: bool = typer.Option(False, "--json", help="print JSON instead of a table"),
+    force: bool = typer.Option(False, "--force", help="overwrite an existing --write-config file"),
+) -> None:
+    """List attached V4L2 cameras by stable path, with formats and frame rates."""
+    from device.camera_list import config_skeleton, list_cameras
+
+    found = list_cameras()
+    if as_json:
+        typer.echo(json.dumps([c.model_dump() for c in found], indent=2))
+    elif not found:
+        err.print("no V4L2 cameras found under /dev/v4l/by-path")
+    for cam in [] if as_json else found:
+        typer.echo(f"{cam.stable_path}\n  now {cam.device_node}  {cam.card}  {cam.by_id or ''}")
+        for f in cam.formats:
+            rates = ", ".join(f"{r:g}" for r in f.fps)
+            typer.echo(f"    {f.pixel_format:6} {f.width}x{f.height} @ {rates} fps")
+    if write_config is not None:
+        if write_config.exists() and not force:
+            _fail(f"{write_config} exists (use --force to overwrite)")
+        write_config.parent.mkdir(parents=True, exist_ok=True)
+        write_config.write_text(config_skeleton(found))
+        err.print(f"wrote {write_config} ({len(found)} camera(s))")
+
+
+@app.command()
+def schema() -> None:
+    """Print the JSON Schema of session.json."""
+    typer.echo(json.dumps(manifest_json_schema(), indent=2))
+
+
+if __name__ == "__main__":
+    app()

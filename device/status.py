@@ -1,0 +1,64 @@
+"""The small status file the running recorder rewrites every second for `vitamin-device status`."""
+
+from __future__ import annotations
+
+import os
+from datetime import UTC, datetime
+from pathlib import Path
+
+from pydantic import BaseModel, ValidationError
+
+STALE_AFTER_S = 10.0
+
+
+class StreamStatus(BaseModel):
+    name: str
+    topic: str
+    connected: bool
+    frames: int
+    drops: int
+    fps: float
+
+
+class RecorderStatus(BaseModel):
+    running: bool = True
+    pid: int
+    updated_at: datetime
+    state: str
+    session_id: str | None = None
+    session_dir: str | None = None
+    episode: int | None = None  # the open episode's index
+    episodes: int = 0
+    streams: list[StreamStatus] = []
+    free_bytes: int | None = None
+    disk_low: bool = False
+
+
+def write_status(path: Path, status: RecorderStatus) -> None:
+    """Replace the file atomically (no fsync: it is rewritten every second and not kept)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(status.model_dump_json(indent=2))
+    os.replace(tmp, path)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def read_status(path: Path) -> RecorderStatus | None:
+    """The last status written; `running` is false when the writer is gone or silent."""
+    try:
+        status = RecorderStatus.model_validate_json(Path(path).read_bytes())
+    except (OSError, ValidationError):
+        return None
+    age = (datetime.now(UTC) - status.updated_at).total_seconds()
+    status.running = _alive(status.pid) and age < STALE_AFTER_S
+    return status
