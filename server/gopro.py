@@ -13,6 +13,9 @@ from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
+import av
+from pydantic import BaseModel
+
 _NEW = re.compile(r"^G([XH])(\d{2})(\d{4})\.MP4$", re.IGNORECASE)
 _OLD_FIRST = re.compile(r"^GOPR(\d{4})\.MP4$", re.IGNORECASE)
 _OLD_NEXT = re.compile(r"^GP(\d{2})(\d{4})\.MP4$", re.IGNORECASE)
@@ -54,3 +57,81 @@ def group_recordings(paths: Iterable[Path]) -> list[list[Path]]:
         [p for _, p in sorted(ch)] for _, ch in sorted(named.items(), key=lambda kv: kv[0][1])
     ]
     return groups + [[p] for p in sorted(others)]
+
+
+# --- metadata --------------------------------------------------------------------------
+
+# Firmware strings start with a camera code (HD5.02.02.00.00 is a HERO5 Black).
+_FIRMWARE_MODELS = {
+    "HD3": "HERO3",
+    "HD4": "HERO4",
+    "HD5": "HERO5 Black",
+    "HD6": "HERO6 Black",
+    "HD7": "HERO7 Black",
+    "HD8": "HERO8 Black",
+    "HD9": "HERO9 Black",
+    "H21": "HERO10 Black",
+    "H22": "HERO11 Black",
+    "H23": "HERO12 Black",
+    "H24": "HERO13 Black",
+}
+
+
+class NotAVideoError(ValueError):
+    """A file given as a GoPro recording has no readable video stream."""
+
+
+class GoProMetadata(BaseModel):
+    model: str | None = None
+    firmware: str | None = None
+    creation_time: str | None = None
+    timecode: str | None = None
+    width: int
+    height: int
+    fps: float
+    duration_s: float | None = None
+    codec: str | None = None
+    has_telemetry: bool = False
+
+
+def read_metadata(path: Path) -> GoProMetadata:
+    """Model, firmware, creation time, timecode, resolution and fps of an MP4 (PyAV)."""
+    try:
+        container = av.open(str(path))
+    except (av.FFmpegError, OSError, ValueError) as exc:
+        raise NotAVideoError(f"{Path(path).name} is not a video file: {exc}") from exc
+    with container:
+        if not container.streams.video:
+            raise NotAVideoError(f"{Path(path).name} has no video stream")
+        video = container.streams.video[0]
+        fmt_meta = dict(container.metadata)
+        firmware = fmt_meta.get("firmware")
+        rate = video.average_rate or video.guessed_rate
+        handlers = [s.metadata.get("handler_name", "") for s in container.streams]
+        return GoProMetadata(
+            model=_model(path, firmware),
+            firmware=firmware,
+            creation_time=fmt_meta.get("creation_time") or video.metadata.get("creation_time"),
+            timecode=video.metadata.get("timecode") or fmt_meta.get("timecode"),
+            width=video.codec_context.width,
+            height=video.codec_context.height,
+            fps=float(rate) if rate else 0.0,
+            duration_s=container.duration / 1e6 if container.duration else None,
+            codec=video.codec_context.name,
+            has_telemetry=any("GoPro MET" in h for h in handlers),
+        )
+
+
+def _model(path: Path, firmware: str | None) -> str | None:
+    """The camera model from the GPMF device name, else from the firmware prefix."""
+    try:
+        import telemetry_parser
+
+        parser = telemetry_parser.Parser(str(path))
+        if parser.model:
+            return f"{parser.camera} {parser.model}".strip() if parser.camera else parser.model
+    except Exception:  # telemetry-parser raises bare Exceptions for files it does not know
+        pass
+    if firmware:
+        return _FIRMWARE_MODELS.get(firmware[:3].upper())
+    return None

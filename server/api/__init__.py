@@ -1,0 +1,1 @@
+"""HTTP API, versioned under `/api/v1`."""

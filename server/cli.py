@@ -1,0 +1,159 @@
+"""`vitamin-server`: serve, import, token, process, sync-video."""
+
+from __future__ import annotations
+
+import logging
+import sys
+from pathlib import Path
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+from server.config import ServerSettings
+
+app = typer.Typer(help="ViTaMIn processing server", no_args_is_help=True)
+token_app = typer.Typer(help="Bearer tokens", no_args_is_help=True)
+app.add_typer(token_app, name="token")
+err = Console(stderr=True)
+
+
+def _fail(message: str) -> None:
+    err.print(f"[red]error:[/red] {message}", highlight=False)
+    raise typer.Exit(1)
+
+
+def _settings(data: Path | None) -> ServerSettings:
+    return ServerSettings(data=data) if data is not None else ServerSettings()
+
+
+DataOpt = typer.Option(None, "--data", help="data root (default $VITAMIN_DATA or ./vitamin-data)")
+
+
+@app.command()
+def serve(
+    host: str = typer.Option("127.0.0.1", help="address to listen on"),
+    port: int = typer.Option(8000, help="TCP port"),
+    data: Path | None = DataOpt,
+) -> None:
+    """Run the HTTP server (API, uploads, web pages, jobs)."""
+    import uvicorn
+
+    from server.app import create_app
+
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    uvicorn.run(create_app(_settings(data)), host=host, port=port, log_config=None)
+
+
+@token_app.command("create")
+def token_create(
+    device: str | None = typer.Option(None, "--device", help="device id (own sessions only)"),
+    user: str | None = typer.Option(None, "--user", help="user name (everything)"),
+    data: Path | None = DataOpt,
+) -> None:
+    """Mint a token and print it once (only its hash is stored)."""
+    from server.security import create_token
+
+    if (device is None) == (user is None):
+        _fail("give exactly one of --device ID or --user NAME")
+    catalog = _catalog(_settings(data))
+    try:
+        token = create_token(catalog, "device" if device else "user", device or user)
+    except ValueError as exc:
+        _fail(str(exc))
+    typer.echo(token)
+
+
+def _catalog(settings: ServerSettings):
+    from server.catalog import Catalog
+    from server.storage import DataRoot
+
+    DataRoot(settings.data).init()
+    catalog = Catalog(settings.resolved_database_url())
+    catalog.migrate()
+    return catalog
+
+
+@app.command("import")
+def import_(
+    session_dir: Path = typer.Argument(..., help="a session folder (session.json + segments)"),
+    gopro: list[Path] = typer.Option([], "--gopro", help="GoPro files (chapters) to add"),
+    data: Path | None = DataOpt,
+) -> None:
+    """Import a session folder and GoPro files copied to this machine; queue its jobs."""
+    from server.importer import ImportFailed, import_session
+
+    settings = _settings(data)
+    with _progress() as progress:
+        task = progress.add_task("import", total=None)
+
+        def report(done: int, total: int, what: str) -> None:
+            progress.update(task, completed=done, total=total, description=what)
+
+        try:
+            result = import_session(settings, session_dir, gopro, report)
+        except ImportFailed as exc:
+            _fail(str(exc))
+    typer.echo(result.text())
+
+
+@app.command()
+def process(
+    session_id: str = typer.Argument(...),
+    json_out: bool = typer.Option(False, "--json", help="print the summary as JSON"),
+    data: Path | None = DataOpt,
+) -> None:
+    """Align and cut one session now, in this process (the job the server queues)."""
+    from server.storage import DataRoot, StorageError
+
+    try:
+        from server.pipeline.process import process_session, render_summary_text
+    except ImportError as exc:
+        _fail(f"processing is not available: {exc}")
+    try:
+        session_dir = DataRoot(_settings(data).data).session_dir(session_id)
+    except StorageError as exc:
+        _fail(str(exc))
+    if not session_dir.is_dir():
+        _fail(f"no session {session_id} under {session_dir.parent}")
+    with _progress() as progress:
+        task = progress.add_task("process", total=1.0)
+        summary = process_session(
+            session_dir, progress=lambda f, m: progress.update(task, completed=f, description=m)
+        )
+    typer.echo(summary.model_dump_json(indent=2) if json_out else render_summary_text(summary))
+
+
+@app.command("sync-video")
+def sync_video(
+    out: Path = typer.Argument(..., help="MP4 to write"),
+    duration_s: float = typer.Option(20.0, help="length in seconds"),
+    seed: int = typer.Option(0),
+    dwell_min_ms: float = typer.Option(80.0),
+    dwell_max_ms: float = typer.Option(160.0),
+    width: int = typer.Option(1280),
+    height: int = typer.Option(720),
+    fps: float = typer.Option(60.0),
+) -> None:
+    """Render the /sync marker sequence as a video (to film from a screen, or for tests)."""
+    try:
+        from server.pipeline.sync_video import render_sync_video
+    except ImportError as exc:
+        _fail(f"sync video rendering is not available: {exc}")
+    render_sync_video(out, duration_s, seed, (dwell_min_ms, dwell_max_ms), (width, height), fps)
+    typer.echo(str(out))
+
+
+def _progress() -> Progress:
+    return Progress(
+        TextColumn("{task.description}"),
+        BarColumn(),
+        TextColumn("{task.percentage:>3.0f}%"),
+        TimeRemainingColumn(),
+        console=Console(stderr=True),
+        transient=not sys.stderr.isatty(),
+    )
+
+
+if __name__ == "__main__":
+    app()

@@ -1,0 +1,26 @@
+"""Server settings: environment variables `VITAMIN_*` (the data root is `VITAMIN_DATA`)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+GIB = 1 << 30
+
+
+class ServerSettings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="VITAMIN_", extra="ignore")
+
+    data: Path = Field(Path("vitamin-data"), description="the data root")
+    database_url: str | None = Field(None, description="SQLAlchemy URL; default SQLite file")
+    max_upload_bytes: int = Field(64 * GIB, gt=0, description="largest file one upload may be")
+    max_manifest_bytes: int = Field(16 << 20, gt=0)
+    job_workers: int = Field(2, ge=1, le=64)
+    job_lease_s: float = Field(60.0, gt=0)
+    job_max_attempts: int = Field(3, ge=1)
+    cookie_secure: bool = Field(False, description="mark the sign-in cookie Secure (HTTPS)")
+
+    def resolved_database_url(self) -> str:
+        return self.database_url or f"sqlite:///{self.data.resolve() / 'catalog.sqlite'}"

@@ -1,0 +1,208 @@
+"""Real servers in child processes and real session folders, for the demo, tests and
+benchmarks."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from datetime import UTC, datetime, timedelta
+from pathlib import Path
+
+import httpx
+import numpy as np
+import simplejpeg
+
+from server.catalog import Catalog
+from server.config import ServerSettings
+from server.security import TokenKind, create_token
+from server.storage import DataRoot
+from shared import topics
+from shared.manifest import (
+    ClockInfo,
+    Episode,
+    SegmentInfo,
+    SessionManifest,
+    StreamInfo,
+    segment_name,
+    write_manifest,
+)
+from shared.mcapio import SegmentWriter, file_sha256
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@dataclass
+class ServerProcess:
+    data_root: Path
+    port: int
+    env: dict[str, str] = field(default_factory=dict)
+    log_path: Path | None = None
+    process: subprocess.Popen | None = None
+
+    @property
+    def url(self) -> str:
+        return f"http://127.0.0.1:{self.port}"
+
+    def start(self, timeout_s: float = 120.0) -> ServerProcess:
+        env = {**os.environ, **self.env, "VITAMIN_DATA": str(self.data_root)}
+        log = open(self.log_path, "ab") if self.log_path else subprocess.DEVNULL
+        cmd = [sys.executable, "-m", "server.cli", "serve", "--port", str(self.port)]
+        self.process = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT)
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if self.process.poll() is not None:
+                raise RuntimeError(
+                    f"server exited with {self.process.returncode} ({self.log_path})"
+                )
+            try:
+                if httpx.get(self.url + "/healthz", timeout=2).status_code == 200:
+                    return self
+            except httpx.HTTPError:
+                pass
+            time.sleep(0.2)
+        self.kill()
+        raise RuntimeError(f"server did not answer on {self.url} within {timeout_s:.0f} s")
+
+    def kill(self) -> None:
+        """SIGKILL: the harshest stop, as a crash or power cut would be."""
+        if self.process is not None and self.process.poll() is None:
+            self.process.kill()
+            self.process.wait(timeout=30)
+
+    def stop(self) -> None:
+        if self.process is not None and self.process.poll() is None:
+            self.process.send_signal(signal.SIGTERM)
+            try:
+                self.process.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                self.kill()
+
+
+def start_server(
+    data_root: Path,
+    port: int | None = None,
+    env: dict[str, str] | None = None,
+    log_path: Path | None = None,
+) -> ServerProcess:
+    """Start `vitamin-server serve` on 127.0.0.1 and wait until it answers."""
+    proc = ServerProcess(Path(data_root), port or free_port(), env or {}, log_path)
+    return proc.start()
+
+
+def mint_token(data_root: Path, kind: TokenKind, name: str) -> str:
+    """Create a device or user token in the data root's catalog (server may be running)."""
+    settings = ServerSettings(data=Path(data_root))
+    DataRoot(settings.data).init()
+    catalog = Catalog(settings.resolved_database_url())
+    try:
+        catalog.migrate()
+        return create_token(catalog, kind, name)
+    finally:
+        catalog.dispose()
+
+
+STREAMS = [("sync", topics.SYNC_IMAGE), ("tactile_left", topics.TACTILE_LEFT_IMAGE)]
+T0_NS = 1_765_620_000_000_000_000
+
+
+def _jpeg(rng: np.random.Generator, width: int = 96, height: int = 72) -> bytes:
+    img = rng.integers(0, 255, (height, width, 3), dtype=np.uint8)
+    return simplejpeg.encode_jpeg(img, quality=90, colorspace="RGB")
+
+
+def make_session(
+    parent: Path,
+    device_id: str = "pi-test",
+    segments: int = 2,
+    frames: int = 30,
+    ended: bool = True,
+    seed: int = 0,
+    frame_size: tuple[int, int] = (96, 72),
+) -> Path:
+    """A real session folder: MCAP segments of JPEG frames at 30 fps, one episode, manifest."""
+    rng = np.random.default_rng(seed)
+    started = datetime(2026, 12, 13, 10, 0, seed % 60, tzinfo=UTC)
+    session_id = f"{device_id}-{started.strftime('%Y%m%dT%H%M%SZ')}"
+    session_dir = Path(parent) / session_id
+    session_dir.mkdir(parents=True)
+    infos, t = [], T0_NS
+    for i in range(segments):
+        path = session_dir / segment_name(i)
+        w = SegmentWriter(path)
+        if i == 0:
+            w.write_episode_event(0, "start", t)
+        for _ in range(frames):
+            for _name, topic in STREAMS:
+                w.write_image(topic, _jpeg(rng, *frame_size), t, t + 1000)
+            t += 33_333_333
+        if i == segments - 1:
+            w.write_episode_event(0, "stop", t)
+        w.close()
+        infos.append(
+            SegmentInfo(file=path.name, sha256=file_sha256(path), bytes=path.stat().st_size)
+        )
+    manifest = SessionManifest(
+        session_id=session_id,
+        device_id=device_id,
+        started_at=started,
+        ended_at=started + timedelta(seconds=(t - T0_NS) / 1e9) if ended else None,
+        clock=ClockInfo(realtime_minus_monotonic_ns=T0_NS - 1_000_000_000),
+        streams=[
+            StreamInfo(name=n, topic=tp, width=frame_size[0], height=frame_size[1], fps=30)
+            for n, tp in STREAMS
+        ],
+        episodes=[Episode(index=0, start_ns=T0_NS, stop_ns=t)],
+        segments=infos,
+    )
+    write_manifest(session_dir, manifest)
+    return session_dir
+
+
+@dataclass
+class LiveServer:
+    proc: ServerProcess
+    user_token: str
+    device_token: str  # device "pi-test"
+    other_token: str  # device "pi-other"
+
+    @property
+    def url(self) -> str:
+        return self.proc.url
+
+    @property
+    def data_root(self) -> Path:
+        return self.proc.data_root
+
+    def client(self, token: str | None = None) -> httpx.Client:
+        headers = {"Authorization": f"Bearer {token}"} if token else {}
+        return httpx.Client(base_url=self.url, headers=headers, timeout=60)
+
+    def wait_for(self, predicate, timeout_s: float = 120.0, what: str = "condition"):
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            value = predicate()
+            if value:
+                return value
+            time.sleep(0.3)
+        raise AssertionError(f"timed out waiting for {what}")
+
+
+def live_server(tmp: Path, env: dict[str, str] | None = None) -> LiveServer:
+    """A server on a fresh data root under `tmp`, with a user and two device tokens."""
+    root = tmp / "server-data"
+    tokens = (
+        mint_token(root, "user", "alice"),
+        mint_token(root, "device", "pi-test"),
+        mint_token(root, "device", "pi-other"),
+    )
+    proc = start_server(root, env=env, log_path=tmp / "server.log")
+    return LiveServer(proc, *tokens)

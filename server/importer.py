@@ -1,0 +1,108 @@
+"""Import a session folder and GoPro files already on this machine (an SD card copy).
+
+Files are copied into the data root with their SHA-256 computed on the way and accepted
+by the same rules as uploads; importing the same files again changes nothing.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import secrets
+from collections.abc import Callable
+from pathlib import Path
+
+from pydantic import BaseModel, ValidationError
+
+from server.catalog import Catalog
+from server.config import ServerSettings
+from server.errors import ServiceError
+from server.gopro import group_recordings
+from server.security import Principal
+from server.sessions import accept_gopro, accept_segment, file_kind, put_manifest
+from server.storage import DataRoot
+from shared.manifest import read_manifest
+
+CLI = Principal(token_id="cli", kind="user", name="cli")
+Report = Callable[[int, int, str], None]
+
+
+class ImportFailed(RuntimeError):
+    pass
+
+
+class ImportResult(BaseModel):
+    session_id: str
+    segments: list[str]
+    gopro: list[str]
+    status: str
+
+    def text(self) -> str:
+        return (
+            f"{self.session_id}: {len(self.segments)} segments, "
+            f"{len(self.gopro)} GoPro files, status {self.status}"
+        )
+
+
+def import_session(
+    settings: ServerSettings, session_dir: Path, gopro: list[Path], report: Report | None = None
+) -> ImportResult:
+    root = DataRoot(settings.data).init()
+    catalog = Catalog(settings.resolved_database_url())
+    catalog.migrate()
+    try:
+        manifest = read_manifest(session_dir)
+    except (OSError, ValueError, ValidationError) as exc:
+        raise ImportFailed(f"{session_dir}: no valid session.json ({exc})") from exc
+    files = [session_dir / seg.file for seg in manifest.segments]
+    chapters = [p for group in group_recordings(gopro) for p in group]
+    for p in files + chapters:
+        if not p.is_file():
+            raise ImportFailed(f"{p} is missing")
+    for p in chapters:
+        if file_kind(p.name) != "gopro":
+            raise ImportFailed(f"{p.name} is not a GoPro file name (an .MP4)")
+    total = sum(p.stat().st_size for p in files + chapters)
+    done = 0
+    try:
+        put_manifest(catalog, root, CLI, manifest.session_id, manifest)
+        for p in files + chapters:
+            part, sha = _stage(root, p, _reporter(report, done, total, p.name))
+            accept = accept_segment if p in files else accept_gopro
+            accept(catalog, root, manifest.session_id, p.name, part, sha)
+            done += p.stat().st_size
+        view = put_manifest(catalog, root, CLI, manifest.session_id, manifest)
+    except ServiceError as exc:
+        raise ImportFailed(exc.message) from exc
+    finally:
+        catalog.dispose()
+    return ImportResult(
+        session_id=manifest.session_id,
+        segments=[p.name for p in files],
+        gopro=[p.name for p in chapters],
+        status=view.status,
+    )
+
+
+def _reporter(report: Report | None, done: int, total: int, name: str) -> Callable[[int], None]:
+    def step(copied: int) -> None:
+        if report is not None:
+            report(done + copied, total, name)
+
+    return step
+
+
+def _stage(root: DataRoot, src: Path, report: Callable[[int], None]) -> tuple[Path, str]:
+    """Copy `src` into the upload staging area, fsynced, hashing it on the way."""
+    part = root.upload_part(secrets.token_hex(16))
+    sha = hashlib.sha256()
+    copied = 0
+    with open(src, "rb") as fin, open(part, "xb") as fout:
+        while block := fin.read(8 << 20):
+            fout.write(block)
+            sha.update(block)
+            copied += len(block)
+            report(copied)
+        fout.flush()
+        os.fsync(fout.fileno())
+    return part, sha.hexdigest()

@@ -1,0 +1,103 @@
+"""Bearer tokens: device tokens (own sessions only) and user tokens (everything).
+
+A token reads `vtm_<id>_<secret>`; the catalog keeps only SHA-256 of the secret, found by
+id and compared in constant time. The web pages carry the same token in an HttpOnly cookie.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import hmac
+import re
+import secrets
+from dataclasses import dataclass
+from typing import Literal
+
+from fastapi import HTTPException, Request
+
+from server.catalog import Catalog, Token
+from shared.manifest import SAFE_NAME_PATTERN
+
+COOKIE_NAME = "vitamin_token"
+_TOKEN_RE = re.compile(r"^vtm_([a-z0-9]{16})_([A-Za-z0-9_-]{20,100})$")
+
+TokenKind = Literal["device", "user"]
+
+
+@dataclass(frozen=True)
+class Principal:
+    token_id: str
+    kind: TokenKind
+    name: str
+
+    def may_access(self, device_id: str) -> bool:
+        return self.kind == "user" or self.name == device_id
+
+    @property
+    def is_user(self) -> bool:
+        return self.kind == "user"
+
+
+def _digest(secret: str) -> str:
+    return hashlib.sha256(secret.encode()).hexdigest()
+
+
+def create_token(catalog: Catalog, kind: TokenKind, name: str) -> str:
+    """Mint a token; the plain text is returned once and never stored."""
+    if not re.fullmatch(SAFE_NAME_PATTERN, name):
+        raise ValueError(f"not a valid {kind} name: {name!r} (letters, digits, _ and -)")
+    token_id = secrets.token_hex(8)
+    secret = secrets.token_urlsafe(32)
+    with catalog.session() as s:
+        s.add(Token(id=token_id, kind=kind, name=name, secret_sha256=_digest(secret)))
+    return f"vtm_{token_id}_{secret}"
+
+
+def verify_token(catalog: Catalog, token: str) -> Principal | None:
+    m = _TOKEN_RE.match(token)
+    if m is None:
+        return None
+    with catalog.session() as s:
+        row = s.get(Token, m[1])
+        if row is None or row.revoked_at is not None:
+            return None
+        if not hmac.compare_digest(row.secret_sha256, _digest(m[2])):
+            return None
+        return Principal(row.id, row.kind, row.name)  # type: ignore[arg-type]
+
+
+def token_from_request(request: Request) -> str | None:
+    auth = request.headers.get("authorization")
+    if auth:
+        scheme, _, value = auth.partition(" ")
+        return value.strip() if scheme.lower() == "bearer" else None
+    return request.cookies.get(COOKIE_NAME)
+
+
+def authenticate(request: Request) -> Principal:
+    """FastAPI dependency: the caller, or 401 with the reason."""
+    token = token_from_request(request)
+    if not token:
+        raise HTTPException(
+            401, "missing bearer token (Authorization: Bearer vtm_...)", _challenge()
+        )
+    principal = verify_token(request.app.state.catalog, token)
+    if principal is None:
+        raise HTTPException(401, "invalid or revoked token", _challenge())
+    return principal
+
+
+def _challenge() -> dict[str, str]:
+    return {"WWW-Authenticate": 'Bearer realm="vitamin"'}
+
+
+def require_user(principal: Principal) -> None:
+    if not principal.is_user:
+        raise HTTPException(403, "this needs a user token; device tokens only upload sessions")
+
+
+def require_access(principal: Principal, device_id: str) -> None:
+    if not principal.may_access(device_id):
+        raise HTTPException(
+            403, f"device {principal.name!r} may not touch sessions of device {device_id!r}"
+        )

@@ -1,0 +1,89 @@
+"""The uploader against a real server: sessions go up, are verified, resume, retention."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from device.uploader import STATE_NAME, backlog, upload_pending
+from server import demo_support as fx
+from shared.mcapio import file_sha256
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    srv = fx.live_server(tmp_path_factory.mktemp("srv"))
+    yield srv
+    srv.proc.stop()
+
+
+def _session(srv, session_id: str) -> dict:
+    with srv.client(srv.user_token) as c:
+        return c.get(f"/api/v1/sessions/{session_id}").json()
+
+
+def test_upload_pending_sends_verifies_and_resends_nothing(server, tmp_path):
+    pi = tmp_path / "pi"
+    session_dir = fx.make_session(pi, segments=3, frames=20, seed=1)
+    assert backlog(pi).files == 3
+
+    report = upload_pending(pi, server.url, server.device_token, chunk_size=256 << 10)
+
+    assert report.errors == []
+    assert report.sessions_complete == [session_dir.name]
+    assert len(report.files_uploaded) == 3
+    for seg in sorted(session_dir.glob("segment_*.mcap")):
+        stored = server.data_root / "sessions" / session_dir.name / "raw" / seg.name
+        assert file_sha256(stored) == file_sha256(seg)
+    assert backlog(pi).files == 0
+
+    view = server.wait_for(
+        lambda: (s := _session(server, session_dir.name))["status"] == "verified" and s,
+        what="verification job",
+    )
+    assert [j["kind"] for j in view["jobs"]] == ["ingest"]
+    index = json.loads(
+        (server.data_root / "sessions" / session_dir.name / "derived" / "index.json").read_text()
+    )
+    assert {s["name"]: s["frames"] for s in index["streams"]} == {"sync": 60, "tactile_left": 60}
+
+    again = upload_pending(pi, server.url, server.device_token)
+    assert again.errors == [] and again.files_uploaded == [] and again.bytes_sent == 0
+    files = _session(server, session_dir.name)["files"]
+    assert len(files) == 3  # nothing duplicated
+
+
+def test_partial_session_then_final_manifest(server, tmp_path):
+    pi = tmp_path / "pi"
+    session_dir = fx.make_session(pi, segments=2, frames=10, ended=False, seed=2)
+    report = upload_pending(pi, server.url, server.device_token)
+    assert report.errors == [] and report.sessions_complete == []
+    assert _session(server, session_dir.name)["status"] == "receiving"
+    assert backlog(pi).sessions == 1  # still recording
+
+    manifest = json.loads((session_dir / "session.json").read_text())
+    manifest["ended_at"] = "2026-12-13T10:00:30Z"
+    (session_dir / "session.json").write_text(json.dumps(manifest))
+    report = upload_pending(pi, server.url, server.device_token)
+    assert report.files_uploaded == []  # segments were already confirmed
+    assert report.sessions_complete == [session_dir.name]
+    assert _session(server, session_dir.name)["status"] in ("complete", "verified")
+
+
+def test_retention_deletes_only_confirmed_sessions(server, tmp_path):
+    pi = tmp_path / "pi"
+    done = fx.make_session(pi, segments=1, frames=5, seed=3)
+    recording = fx.make_session(pi, segments=1, frames=5, ended=False, seed=4)
+    report = upload_pending(pi, server.url, server.device_token, delete_confirmed=True)
+    assert report.deleted == [done.name]
+    assert not done.exists() and recording.exists()
+    assert (pi / STATE_NAME).exists()
+
+
+def test_server_away_is_reported_and_nothing_deleted(tmp_path):
+    pi = tmp_path / "pi"
+    session_dir = fx.make_session(pi, segments=1, frames=5, seed=5)
+    report = upload_pending(pi, "http://127.0.0.1:9", "vtm_x", delete_confirmed=True)
+    assert len(report.errors) == 1 and session_dir.name in report.errors[0]
+    assert session_dir.exists() and report.deleted == []
