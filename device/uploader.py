@@ -161,8 +161,13 @@ def upload_file(
     path: Path,
     sha256: str,
     chunk_size: int = DEFAULT_CHUNK,
+    checksum: bool = True,
 ) -> int:
-    """Send one file with tus, resuming a stored upload URL; returns the bytes sent."""
+    """Send one file with tus, resuming a stored upload URL; returns the bytes sent.
+
+    With `checksum` every PATCH carries its SHA-1 (tus checksum extension), so the server
+    drops a chunk damaged on the way; a chunk cut short is then resent whole.
+    """
     metadata = {"session_id": session_id, "filename": path.name, "sha256": sha256}
     storage = _UrlStorage(store, session_id, path.name)
     kwargs = dict(
@@ -171,7 +176,7 @@ def upload_file(
         metadata=metadata,
         store_url=True,
         url_storage=storage,
-        upload_checksum=True,
+        upload_checksum=checksum,
     )
     try:
         uploader = api.tus().uploader(**kwargs)
