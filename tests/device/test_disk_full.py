@@ -1,0 +1,57 @@
+"""Below the free-space floor the episode and session stop cleanly and the LED says so."""
+
+from __future__ import annotations
+
+from device.controls import Pattern
+from device.recorder import RecorderState
+from shared.manifest import read_manifest
+from shared.mcapio import is_complete, read_episode_events
+
+
+def test_disk_full_stops_episode_and_session(make_config, rig_factory, wait_for):
+    free = {"bytes": 50 << 30}
+    config = make_config(
+        thresholds={
+            "free_space_floor": 1 << 30,
+            "free_space_warn": 2 << 30,
+            "disk_check_interval_s": 0.1,
+        }
+    )
+    rig = rig_factory(config, disk_free=lambda _path: free["bytes"])
+    rig.recorder.start()
+    rig.press()
+    wait_for(lambda: rig.recorder.state == RecorderState.SESSION, what="session")
+    rig.press()
+    wait_for(lambda: rig.recorder.state == RecorderState.EPISODE, what="episode")
+    assert rig.controls.feedback.pattern == Pattern.RECORDING
+    free["bytes"] = (3 << 30) // 2  # nearly full: warn
+    wait_for(lambda: rig.controls.feedback.pattern == Pattern.DISK_LOW_RECORDING, what="warning")
+    free["bytes"] = 100 << 20  # below the floor
+    wait_for(lambda: rig.recorder.state == RecorderState.DISK_FULL, what="disk full")
+    assert rig.controls.feedback.pattern == Pattern.DISK_FULL
+    manifest = rig.recorder.finished[-1]
+    session_dir = config.data_dir / manifest.session_id
+    on_disk = read_manifest(session_dir)
+    assert on_disk.end_reason == "disk_full" and on_disk.ended_at is not None
+    assert on_disk.episodes[0].stop_ns is not None
+    segment = session_dir / on_disk.segments[0].file
+    assert is_complete(segment)
+    assert [e.event for e in read_episode_events(segment)] == ["start", "stop"]
+    # the LED pin really blinks the disk-full pattern
+    wait_for(lambda: len(rig.led.states) > 6, what="LED blinking")
+    assert {s.state for s in rig.led.states[-6:]} == {True, False}
+    # a short press does not start a session on a full disk
+    rig.press()
+    wait_for(lambda: rig.recorder._commands.empty(), what="press handled")  # noqa: SLF001
+    assert rig.recorder.session is None and rig.recorder.state == RecorderState.DISK_FULL
+
+
+def test_floor_above_free_space_refuses_to_start(make_config, rig_factory, wait_for):
+    config = make_config(
+        start_session_at_boot=True, thresholds={"free_space_floor": 1 << 50}
+    )  # 1 PiB: always "full"
+    rig = rig_factory(config)
+    rig.recorder.start()
+    wait_for(lambda: rig.recorder.state == RecorderState.DISK_FULL, what="disk full")
+    assert rig.recorder.session is None and not list(config.data_dir.glob("*/session.json"))
+    assert rig.controls.feedback.pattern == Pattern.DISK_FULL

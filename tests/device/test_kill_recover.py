@@ -1,0 +1,122 @@
+"""`vitamin-device record` killed with SIGKILL mid-episode, then recovered: every frame
+older than about a second before the kill is on disk, and the session ends valid."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from shared import topics
+from shared.manifest import read_manifest
+from shared.mcapio import file_sha256, is_complete, read_session_images
+
+FPS = 30
+PERIOD_NS = 1e9 / FPS
+CONFIG = """\
+device_id = "kill-test"
+data_dir = "{data}"
+status_file = "{status}"
+start_session_at_boot = true
+[thresholds]
+flush_interval_s = 0.5
+free_space_floor = 0
+free_space_warn = 0
+[[cameras]]
+name = "sync"
+source = "synthetic"
+pattern = "sync"
+exposure_us = 2000
+[[cameras]]
+name = "tactile_left"
+source = "synthetic"
+[[cameras]]
+name = "tactile_right"
+source = "synthetic"
+"""
+
+
+def _cli(*args: str, **kwargs) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "device.cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        **kwargs,
+    )
+
+
+def _status(config: Path) -> dict:
+    out = _cli("status", "-c", str(config))
+    return json.loads(out.stdout) if out.stdout.strip() else {}
+
+
+def test_sigkill_mid_episode_then_recover(tmp_path, wait_for):
+    data, config = tmp_path / "data", tmp_path / "device.toml"
+    config.write_text(CONFIG.format(data=data, status=tmp_path / "status.json"))
+    env = {**os.environ, "GPIOZERO_PIN_FACTORY": "mock", "PYTHONUNBUFFERED": "1"}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "device.cli", "record", "-c", str(config)],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    try:
+        _wait_status(
+            wait_for,
+            config,
+            lambda s: s.get("state") == "session" and all(x["frames"] > 5 for x in s["streams"]),
+        )
+        proc.send_signal(signal.SIGUSR1)  # a short press: start an episode
+        status = _wait_status(wait_for, config, lambda s: s.get("state") == "episode")
+        assert status["running"] and status["episode"] == 0 and status["free_bytes"] > 0
+        status = _wait_status(wait_for, config, lambda s: all(x["fps"] > 5 for x in s["streams"]))
+        assert [x["name"] for x in status["streams"]] == ["sync", "tactile_left", "tactile_right"]
+        session_dir = Path(status["session_dir"])
+        offset = read_manifest(session_dir).clock.realtime_minus_monotonic_ns
+        time.sleep(2.5)
+        kill_ns = time.clock_gettime_ns(time.CLOCK_MONOTONIC) + offset
+        proc.kill()
+        proc.wait(30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == -signal.SIGKILL
+    assert read_manifest(session_dir).ended_at is None  # left open by the crash
+    assert not _status(config).get("running", False)
+
+    result = _cli("recover", str(session_dir))
+    assert result.returncode == 0, result.stderr
+
+    manifest = read_manifest(session_dir)
+    assert manifest.ended_at is not None and manifest.end_reason == "recovered"
+    assert manifest.episodes[0].stop_ns is not None  # the open episode is closed
+    assert manifest.segments and all(is_complete(session_dir / s.file) for s in manifest.segments)
+    for seg in manifest.segments:
+        assert file_sha256(session_dir / seg.file) == seg.sha256
+    assert (session_dir / "segment_0000.mcap.damaged").exists()  # the original is kept
+    for stream in manifest.streams:
+        times = [f.log_time_ns for f in read_session_images(session_dir, stream.topic)]
+        assert len(times) == stream.frames > 0
+        # synthetic frames are one period apart: no frame is missing up to the last one
+        steps = [round((b - a) / PERIOD_NS) for a, b in zip(times, times[1:], strict=False)]
+        assert set(steps) == {1}, f"{stream.name}: frames missing inside the recording"
+        lost_s = (kill_ns - times[-1]) / 1e9
+        assert 0 < lost_s < 1.2, f"{stream.name}: the last {lost_s:.2f} s before the kill are lost"
+    assert manifest.streams[0].topic == topics.SYNC_IMAGE
+
+
+def _wait_status(poll, config: Path, condition, timeout: float = 60.0) -> dict:
+    seen: list[dict] = [{}]
+
+    def check() -> bool:
+        seen[0] = _status(config)
+        return bool(seen[0]) and condition(seen[0])
+
+    poll(check, timeout, what=f"recorder status (last: {seen[0]})")
+    return seen[0]

@@ -1,0 +1,123 @@
+"""Recovery: a corrupt MCAP given to `recover` fails clearly and loses nothing; a
+truncated one is repaired; the recorder recovers unfinished sessions when it starts."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from pathlib import Path
+
+from typer.testing import CliRunner
+
+from device.cli import app
+from device.recorder import Recorder
+from shared.clock import SessionClock, datetime_from_ns
+from shared.manifest import (
+    ClockInfo,
+    Episode,
+    SessionManifest,
+    StreamInfo,
+    read_manifest,
+    write_manifest,
+)
+from shared.mcapio import SegmentWriter, is_complete, read_images
+
+runner = CliRunner()
+
+
+def _tree(root: Path) -> dict[str, str]:
+    return {
+        str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(root.rglob("*"))
+        if p.is_file()
+    }
+
+
+def _open_session(root: Path, name: str = "test-pi-20261213T100000Z") -> tuple[Path, int]:
+    """A session as a crash leaves it: manifest open, an episode open, segment cut short."""
+    clock = SessionClock.start()
+    t0 = clock.now_ns()
+    session = root / name
+    session.mkdir(parents=True)
+    writer = SegmentWriter(session / "segment_0000.mcap")
+    for i in range(60):
+        writer.write_image(
+            "/sync/image",
+            b"\xff\xd8jpeg%d\xff\xd9" % i + b"x" * 40_000,
+            t0 + i * 33_333_333,
+            t0 + i * 33_333_333,
+        )
+        if i == 10:
+            writer.write_episode_event(0, "start", t0 + i * 33_333_333)
+        if i % 20 == 19:
+            writer.flush()
+    writer._file.close()  # no footer: what a kill -9 leaves  # noqa: SLF001
+    manifest = SessionManifest(
+        session_id=name,
+        device_id="test-pi",
+        started_at=datetime_from_ns(t0),
+        clock=ClockInfo(realtime_minus_monotonic_ns=clock.realtime_minus_monotonic_ns),
+        streams=[StreamInfo(name="sync", topic="/sync/image", width=640, height=480, fps=30)],
+        episodes=[Episode(index=0, start_ns=t0 + 10 * 33_333_333)],
+    )
+    write_manifest(session, manifest)
+    return session, t0
+
+
+def test_recover_rejects_a_corrupt_mcap_and_deletes_nothing(tmp_path):
+    session, _ = _open_session(tmp_path)
+    (session / "segment_0001.mcap").write_bytes(os.urandom(5000))  # not MCAP at all
+    before = _tree(tmp_path)
+    result = runner.invoke(app, ["recover", str(session)])
+    assert result.exit_code == 1
+    assert "segment_0001.mcap is not an MCAP file" in result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1
+    assert read_manifest(session).ended_at is None  # not marked ended
+    after = _tree(tmp_path)
+    assert set(before) <= set(after)  # nothing deleted
+    assert (
+        after["test-pi-20261213T100000Z/segment_0001.mcap"]
+        == before["test-pi-20261213T100000Z/segment_0001.mcap"]
+    )
+
+
+def test_recover_single_corrupt_file(tmp_path):
+    bad = tmp_path / "segment_0000.mcap"
+    bad.write_bytes(b"\x89MCAP0\r\n" + os.urandom(3000))
+    before = bad.read_bytes()
+    result = runner.invoke(app, ["recover", str(bad)])
+    # a valid magic and garbage after it: repaired to an empty but valid file, original kept
+    assert result.exit_code == 0, result.stderr
+    assert is_complete(bad) and list(read_images(bad)) == []
+    assert (tmp_path / "segment_0000.mcap.damaged").read_bytes() == before
+    garbage = tmp_path / "notes.mcap"
+    garbage.write_text("hello")
+    result = runner.invoke(app, ["recover", str(garbage)])
+    assert result.exit_code == 1 and "not an MCAP file" in result.stderr
+    assert garbage.read_text() == "hello" and sorted(p.name for p in tmp_path.iterdir()) == [
+        "notes.mcap",
+        "segment_0000.mcap",
+        "segment_0000.mcap.damaged",
+    ]
+
+
+def test_recover_repairs_a_truncated_session(tmp_path):
+    session, t0 = _open_session(tmp_path)
+    result = runner.invoke(app, ["recover", str(session)])
+    assert result.exit_code == 0, result.stderr
+    manifest = read_manifest(session)
+    assert manifest.end_reason == "recovered" and manifest.ended_at is not None
+    frames = list(read_images(session / "segment_0000.mcap"))
+    assert len(frames) == 60 and manifest.streams[0].frames == 60  # every flushed chunk
+    assert manifest.episodes[0].stop_ns == frames[-1].log_time_ns
+    assert manifest.segments[0].bytes == (session / "segment_0000.mcap").stat().st_size
+
+
+def test_recorder_recovers_unfinished_sessions_at_start(tmp_path, make_config):
+    config = make_config()
+    session, _ = _open_session(config.data_dir)
+    recorder = Recorder(config, write_status_file=False)
+    recorder.start()
+    recorder.shutdown()
+    manifest = read_manifest(session)
+    assert manifest.end_reason == "recovered" and is_complete(session / "segment_0000.mcap")
