@@ -1,0 +1,85 @@
+"""Tokens (hashes only, device vs user), the sign-in cookie, and the CLI's import/token."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+from server.catalog import Catalog, Token
+from server.demo_support import make_session
+from server.security import create_token, verify_token
+
+
+def test_only_token_hashes_are_stored(tmp_path):
+    db = tmp_path / "c.sqlite"
+    catalog = Catalog(f"sqlite:///{db}")
+    catalog.migrate()
+    token = create_token(catalog, "device", "pi-a")
+    secret = token.rsplit("_", 1)[1]
+    catalog.dispose()
+    blob = b"".join(p.read_bytes() for p in tmp_path.glob("c.sqlite*"))
+    assert secret.encode() not in blob
+    catalog = Catalog(f"sqlite:///{db}")
+    with catalog.session() as s:
+        assert len(s.query(Token).all()) == 1
+    p = verify_token(catalog, token)
+    assert (p.kind, p.name) == ("device", "pi-a")
+    assert verify_token(catalog, token[:-1] + ("A" if token[-1] != "A" else "B")) is None
+    catalog.dispose()
+
+
+def test_sign_in_sets_an_httponly_cookie(server):
+    with server.client() as c:
+        r = c.post("/login", data={"token": server.device_token})
+        assert r.status_code == 403 and "device token" in r.text
+        r = c.post("/login", data={"token": "vtm_nope"})
+        assert r.status_code == 401
+        assert c.get("/").status_code == 303  # not signed in: to /login
+        r = c.post("/login", data={"token": server.user_token})
+        assert r.status_code == 303
+        cookie = r.headers["set-cookie"].lower()
+        assert "httponly" in cookie and "samesite=strict" in cookie
+        assert c.get("/").status_code == 200
+        assert c.get("/api/v1/whoami").json() == {"kind": "user", "name": "alice"}
+
+
+def _cli(*args, data):
+    return subprocess.run(
+        [sys.executable, "-m", "server.cli", *args, "--data", str(data)],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+
+
+def test_cli_token_and_import(tmp_path, shared_data):
+    data = tmp_path / "root"
+    r = _cli("token", "create", "--user", "bob", data=data)
+    assert r.returncode == 0 and r.stdout.startswith("vtm_")
+    r = _cli("token", "create", "--user", "bob", "--device", "pi", data=data)
+    assert r.returncode == 1 and "exactly one" in r.stderr
+    r = _cli("token", "create", "--device", "../pi", data=data)
+    assert r.returncode == 1 and "not a valid" in r.stderr
+
+    session_dir = make_session(tmp_path / "card", segments=2, frames=5, seed=41)
+    clip = shared_data / "gopro" / "karma_hero5.mp4"
+    gopro = tmp_path / "GOPR0007.MP4"
+    gopro.write_bytes(clip.read_bytes())
+    r = _cli("import", str(session_dir), "--gopro", str(gopro), data=data)
+    assert r.returncode == 0, r.stderr
+    assert "2 segments, 1 GoPro files, status complete" in r.stdout
+    raw = data / "sessions" / session_dir.name / "raw"
+    assert sorted(p.name for p in raw.rglob("*") if p.is_file()) == sorted(
+        ["segment_0000.mcap", "segment_0001.mcap", "GOPR0007.MP4", "session.json"]
+    )
+    again = _cli("import", str(session_dir), "--gopro", str(gopro), data=data)
+    assert again.returncode == 0, again.stderr  # importing again changes nothing
+    assert len(list((data / "uploads").iterdir())) == 0
+
+    other = make_session(tmp_path / "card2", segments=1, frames=3, seed=42)
+    manifest = json.loads((other / "session.json").read_text())
+    manifest["segments"][0]["sha256"] = "0" * 64
+    (other / "session.json").write_text(json.dumps(manifest))
+    r = _cli("import", str(other), data=data)
+    assert r.returncode == 1 and "SHA-256" in r.stderr
+    r = _cli("import", str(tmp_path / "nowhere"), data=data)
+    assert r.returncode == 1 and "session.json" in r.stderr
