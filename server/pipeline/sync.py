@@ -1,0 +1,313 @@
+"""Pipeline stage `sync`: the GoPro-to-session clock mapping, written to `derived/sync.json`.
+
+session time (ns) = offset_ns + scale * gopro_video_seconds * 1e9 (DESIGN.md, "Contract:
+server data root and processing outputs"). With sync phases at the start and the end of a
+session the scale (drift) is estimated; with one phase it is 1 and `drift_known` is false.
+See `sync_fit` for how the marker changes constrain the mapping.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from pydantic import BaseModel, Field
+
+from server.pipeline import sync_fit
+from server.pipeline.imu import gopro_shutter_s
+from server.pipeline.sync_detect import NO_ID, FrameIds, detect_gopro, detect_sync_camera
+from server.pipeline.sync_fit import Changes, FitError, Matches
+from server.pipeline.video import Chapter, probe_chapters, session_gopro_files, tagged_shutter_s
+from shared.manifest import SessionManifest, read_manifest, write_atomic
+from shared.topics import SYNC_IMAGE
+
+MIN_MATCHES = 20  # matched changes needed at all
+MIN_PHASE_MATCHES = 10  # matched changes for a stretch to count as a sync phase
+MIN_DRIFT_SPAN_S = 20.0  # phases closer than this do not pin the drift
+PHASE_GAP_S = 5.0  # matched changes further apart than this belong to different phases
+JITTER_TOL_S = 0.001  # timestamp jitter allowed beyond each bracket
+MAX_REJECTED_FRACTION = 0.1
+BAD_INTERVAL_S = 0.002  # a frame interval this far from a whole number of periods is bad
+MAX_BAD_INTERVALS = 0.2
+MAX_UNCERTAINTY_MS = 8.0  # posterior sd of the aligned time beyond which the fit is refused
+SYNC_JSON = "sync.json"
+
+
+class SyncError(ValueError):
+    """No trustworthy mapping: no usable sync phase, or residuals that do not hold up."""
+
+
+class SyncWindow(BaseModel):
+    start_ns: int
+    stop_ns: int
+    gopro_start_s: float
+    gopro_stop_s: float
+    n_matches: int
+
+
+class SyncResidual(BaseModel):
+    t_s: float = Field(description="GoPro video time of the matched change")
+    residual_ms: float = Field(description="Pi bracket centre minus mapped GoPro bracket centre")
+    half_width_ms: float = Field(description="half the sum of both brackets' widths")
+    inlier: bool
+
+
+class CameraSummary(BaseModel):
+    frames: int
+    frames_with_marker: int
+    changes: int
+    exposure_s: float
+    exposure_source: str
+
+
+class SyncResult(BaseModel):
+    format: str = "vitamin.sync/1"
+    scale: float
+    offset_ns: int
+    drift_ppm: float
+    drift_known: bool
+    n_matches: int
+    n_rejected: int
+    residual_rms_ms: float
+    residual_max_ms: float
+    feasible_width_ms: float = Field(
+        description="widest spread of session times the feasible (offset, scale) region gives "
+        "any GoPro frame: a bound on the alignment error when the brackets hold"
+    )
+    uncertainty_ms: float = Field(
+        description="posterior standard deviation of the aligned time, largest over the video"
+    )
+    margin_ms: float = Field(
+        description="largest possible smallest margin inside every bracket (< 0: jitter)"
+    )
+    windows: list[SyncWindow]
+    residuals: list[SyncResidual]
+    sync_camera: CameraSummary
+    gopro: CameraSummary
+    gopro_files: list[str]
+
+    def session_ns(self, gopro_s: np.ndarray | float) -> np.ndarray | float:
+        """Session time (ns, float) of GoPro video time `gopro_s`."""
+        return self.offset_ns + self.scale * np.asarray(gopro_s) * 1e9
+
+    def gopro_s(self, session_ns: np.ndarray | float) -> np.ndarray | float:
+        return (np.asarray(session_ns, np.float64) - self.offset_ns) / (self.scale * 1e9)
+
+
+Exposure = tuple[float, float, str]  # shortest and longest possible exposure (s), source
+
+
+def sync_exposure_s(manifest: SessionManifest) -> Exposure:
+    """The sync camera's exposure from the manifest, else anything up to its frame period."""
+    stream = next((s for s in manifest.streams if s.topic == SYNC_IMAGE), None)
+    if stream is None:
+        raise SyncError(f"the manifest lists no sync camera stream ({SYNC_IMAGE})")
+    if stream.exposure_us:
+        e = stream.exposure_us * 1e-6
+        return e, e, "manifest exposure_us"
+    return 0.0, 1.0 / stream.fps, "unknown: up to the frame period"
+
+
+def gopro_exposure_s(chapters: list[Chapter]) -> Exposure:
+    shutter = gopro_shutter_s(chapters[0].path)
+    if shutter is not None:
+        return shutter, shutter, "GPMF shutter"
+    shutter = tagged_shutter_s(chapters[0].path)
+    if shutter is not None:
+        return shutter, shutter, "comment tag shutter_s"
+    return 0.0, 1.0 / chapters[0].fps, "unknown: up to the frame period"
+
+
+def _summary(frames: FrameIds, changes: Changes, exposure: Exposure) -> CameraSummary:
+    return CameraSummary(
+        frames=len(frames.ids),
+        frames_with_marker=frames.detected,
+        changes=len(changes),
+        exposure_s=exposure[1],
+        exposure_source=exposure[2],
+    )
+
+
+def run_sync(session_dir: Path) -> SyncResult:
+    """Detect, match and fit; write `derived/sync.json`. Raises SyncError to refuse."""
+    raw = Path(session_dir) / "raw"
+    manifest = read_manifest(raw)
+    pi_exposure = sync_exposure_s(manifest)
+    paths = session_gopro_files(raw)
+    if not paths:
+        raise SyncError("no GoPro video under raw/gopro: nothing to align")
+    chapters = probe_chapters(paths)
+    gp_exposure = gopro_exposure_s(chapters)
+    pi_frames = detect_sync_camera(raw, SYNC_IMAGE)
+    if len(pi_frames.ids) == 0:
+        raise SyncError(f"no sync camera frames ({SYNC_IMAGE}) in the session")
+    gp_frames = detect_gopro(chapters)
+    result = align(pi_frames, gp_frames, pi_exposure, gp_exposure)
+    result.gopro_files = [p.name for p in paths]
+    out = Path(session_dir) / "derived"
+    out.mkdir(parents=True, exist_ok=True)
+    write_atomic(out / SYNC_JSON, result.model_dump_json(indent=2).encode())
+    return result
+
+
+def read_sync(session_dir: Path) -> SyncResult:
+    path = Path(session_dir) / "derived" / SYNC_JSON
+    return SyncResult.model_validate_json(path.read_bytes())
+
+
+def align(
+    pi_frames: FrameIds,
+    gp_frames: FrameIds,
+    pi_exposure: Exposure,
+    gp_exposure: Exposure,
+) -> SyncResult:
+    """The mapping from per-frame ids of both cameras (pure; raises SyncError)."""
+    pi_frames = distrust_bad_timestamps(pi_frames)
+    ref_ns = int(pi_frames.times[0])
+    pi_s = (pi_frames.times - ref_ns).astype(np.float64) * 1e-9
+    pi = sync_fit.extract_changes(pi_s, pi_frames.ids, pi_exposure[:2])
+    gp = sync_fit.extract_changes(gp_frames.times, gp_frames.ids, gp_exposure[:2])
+    _require_phase(pi_frames, gp_frames, pi, gp)
+    matches, n_seen = _robust_matches(pi, gp)
+    estimate_scale = _spans_drift(matches)
+    try:
+        fit = sync_fit.fit_intervals(matches, estimate_scale, JITTER_TOL_S)
+    except FitError as exc:
+        raise SyncError(f"the sync fit failed: {exc}") from exc
+    _check_rejections(n_seen - int(fit.inliers.sum()), n_seen)
+    t_end = float(gp_frames.times[-1]) if len(gp_frames.times) else 0.0
+    sd_ms = max(fit.posterior.sd_s(t) for t in (0.0, t_end)) * 1e3
+    if sd_ms > MAX_UNCERTAINTY_MS:
+        raise SyncError(
+            "the sync fit is not trustworthy: the matched changes leave the aligned time "
+            f"uncertain by {sd_ms:.1f} ms (limit {MAX_UNCERTAINTY_MS} ms); record a longer "
+            "sync phase"
+        )
+    width = max(sync_fit.region_extent(matches, fit, estimate_scale, t) for t in (0.0, t_end))
+    return _result(
+        ref_ns,
+        matches,
+        fit,
+        estimate_scale,
+        feasible_width_ms=width * 1e3,
+        uncertainty_ms=sd_ms,
+        sync_camera=_summary(pi_frames, pi, pi_exposure),
+        gopro=_summary(gp_frames, gp, gp_exposure),
+    )
+
+
+def distrust_bad_timestamps(frames: FrameIds) -> FrameIds:
+    """Treat frames whose timestamps break the camera's frame grid as missed detections.
+
+    A frame stamped off its capture time makes both of its intervals differ from a whole
+    number of frame periods. Refuses when too many intervals do (timestamps taken when
+    software received the frames rather than by the driver).
+    """
+    d = np.diff(frames.times).astype(np.float64) * 1e-9
+    if len(d) < 3:
+        return frames
+    period = float(np.median(d))
+    r = np.abs(d - np.maximum(1, np.round(d / period)) * period) > BAD_INTERVAL_S
+    if r.mean() > MAX_BAD_INTERVALS:
+        raise SyncError(
+            f"the sync camera's timestamps are not capture times: {r.mean():.0%} of its frame "
+            f"intervals are more than {BAD_INTERVAL_S * 1e3:g} ms off its {period * 1e3:.2f} ms "
+            "period"
+        )
+    bad = np.zeros(len(frames.ids), bool)
+    bad[1:-1] = r[:-1] & r[1:]
+    return FrameIds(frames.times, np.where(bad, NO_ID, frames.ids).astype(np.int32))
+
+
+def _require_phase(pi_frames: FrameIds, gp_frames: FrameIds, pi: Changes, gp: Changes) -> None:
+    if len(pi) < MIN_MATCHES or len(gp) < MIN_MATCHES:
+        raise SyncError(
+            "no usable sync phase: marker changes seen by the sync camera "
+            f"{len(pi)} ({pi_frames.detected} frames with a marker), by the GoPro {len(gp)} "
+            f"({gp_frames.detected} frames with a marker); need at least {MIN_MATCHES} each"
+        )
+
+
+def _robust_matches(pi: Changes, gp: Changes) -> tuple[Matches, int]:
+    """Matches on one mapping, and how many sync-camera changes had any candidate."""
+    ip, ig = sync_fit.candidate_matches(pi, gp)
+    cand = Matches(pi.lo[ip], pi.hi[ip], gp.lo[ig], gp.hi[ig])
+    if len(cand) < MIN_MATCHES:
+        raise SyncError(
+            f"no usable sync phase: only {len(cand)} marker changes appear in both cameras "
+            f"(need {MIN_MATCHES}); did both film the /sync screen at the same time?"
+        )
+    inl = sync_fit.ransac(cand)
+    resid = cand.a_mid - cand.b_mid  # any consistent choice: only ties between duplicates
+    keep = np.zeros(len(cand), bool)
+    idx = np.flatnonzero(inl)
+    keep[idx[sync_fit.one_to_one(ip[idx], ig[idx], resid[idx] - np.median(resid[idx]))]] = True
+    if keep.sum() < MIN_MATCHES:
+        raise SyncError(
+            f"no usable sync phase: only {int(keep.sum())} marker changes agree on one clock "
+            f"mapping (need {MIN_MATCHES})"
+        )
+    return cand.take(keep), len(np.unique(ip))
+
+
+def phase_groups(t_s: np.ndarray) -> list[np.ndarray]:
+    """Indices of `t_s` grouped into phases separated by more than PHASE_GAP_S."""
+    order = np.argsort(t_s)
+    cuts = np.flatnonzero(np.diff(t_s[order]) > PHASE_GAP_S) + 1
+    return np.split(order, cuts)
+
+
+def _spans_drift(m: Matches) -> bool:
+    groups = [g for g in phase_groups(m.a_mid) if len(g) >= MIN_PHASE_MATCHES]
+    if len(groups) < 2:
+        return False
+    centres = [float(np.mean(m.a_mid[g])) for g in groups]
+    return max(centres) - min(centres) >= MIN_DRIFT_SPAN_S
+
+
+def _check_rejections(rejected: int, n: int) -> None:
+    if rejected > max(3, MAX_REJECTED_FRACTION * n):
+        raise SyncError(
+            f"the sync fit is not trustworthy: {rejected} of {n} marker changes seen by both "
+            "cameras contradict the clock mapping the others agree on"
+        )
+
+
+def _result(
+    ref_ns: int, m: Matches, fit: sync_fit.IntervalFit, estimate_scale: bool, **fields
+) -> SyncResult:
+    """The mapping, its windows and residuals, plus the given `fields`."""
+    mapping = fit.mapping
+    resid_ms = (m.a_mid - mapping(m.b_mid)) * 1e3
+    inl = fit.inliers
+    windows = []
+    for g in phase_groups(m.a_mid[inl]):
+        a, b = m.a_mid[inl][g], m.b_mid[inl][g]
+        windows.append(
+            SyncWindow(
+                start_ns=ref_ns + round(float(a.min()) * 1e9),
+                stop_ns=ref_ns + round(float(a.max()) * 1e9),
+                gopro_start_s=float(b.min()),
+                gopro_stop_s=float(b.max()),
+                n_matches=len(g),
+            )
+        )
+    residuals = [
+        SyncResidual(t_s=float(t), residual_ms=float(r), half_width_ms=float(h), inlier=bool(k))
+        for t, r, h, k in zip(m.b_mid, resid_ms, m.half * 1e3, inl, strict=True)
+    ]
+    return SyncResult(
+        scale=mapping.scale,
+        offset_ns=ref_ns + round(mapping.offset_s * 1e9),
+        drift_ppm=(mapping.scale - 1) * 1e6,
+        drift_known=estimate_scale,
+        n_matches=int(inl.sum()),
+        n_rejected=fit.rejected,  # by the bracket fit; see also n_seen_both
+        residual_rms_ms=float(np.sqrt(np.mean(resid_ms[inl] ** 2))),
+        residual_max_ms=float(np.max(np.abs(resid_ms[inl]))),
+        margin_ms=fit.margin_s * 1e3,
+        windows=windows,
+        residuals=residuals,
+        gopro_files=[],
+        **fields,
+    )

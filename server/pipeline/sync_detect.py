@@ -1,0 +1,99 @@
+"""Sync-marker ids seen in each frame: the sync camera's JPEGs and the GoPro video.
+
+A frame gets the id of the one `DICT_4X4_1000` marker (100-999) it shows, or -1 when it
+shows none or more than one (a frame taken mid-change can show a blend that reads as
+either id, neither, or both; the aligner's brackets are sound for each case). GoPro
+frames are detected on a downscaled luma plane (ids need no sub-pixel corners) in a
+worker thread while the decoder runs, so detection keeps up with decode.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections import deque
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import simplejpeg
+
+from server.pipeline.video import Chapter, iter_gray_frames
+from shared.mcapio import read_session_images
+from shared.sync_markers import SYNC_ID_MAX, SYNC_ID_MIN
+
+NO_ID = -1
+DETECT_WIDTH = 640  # px: the GoPro frame is downscaled to this width for detection
+
+
+@dataclass(frozen=True)
+class FrameIds:
+    """Per frame: its time and the marker id it shows (NO_ID when none)."""
+
+    times: np.ndarray  # int64 ns (sync camera, session clock) or float64 s (GoPro video time)
+    ids: np.ndarray  # int32
+
+    @property
+    def detected(self) -> int:
+        return int(np.count_nonzero(self.ids != NO_ID))
+
+
+def make_detector() -> cv2.aruco.ArucoDetector:
+    params = cv2.aruco.DetectorParameters()
+    params.adaptiveThreshWinSizeMin = 5
+    params.adaptiveThreshWinSizeMax = 25
+    params.adaptiveThreshWinSizeStep = 10
+    params.minMarkerPerimeterRate = 0.1  # the sync marker fills much of the view
+    dictionary = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_1000)
+    return cv2.aruco.ArucoDetector(dictionary, params)
+
+
+def frame_id(detector: cv2.aruco.ArucoDetector, gray: np.ndarray) -> int:
+    """The single sync-marker id in `gray`, or NO_ID (none, or several different ones)."""
+    _, ids, _ = detector.detectMarkers(gray)
+    if ids is None:
+        return NO_ID
+    found = {int(i) for i in ids.ravel() if SYNC_ID_MIN <= int(i) <= SYNC_ID_MAX}
+    return found.pop() if len(found) == 1 else NO_ID
+
+
+def downscale(gray: np.ndarray, width: int = DETECT_WIDTH) -> np.ndarray:
+    h, w = gray.shape
+    if w <= width:
+        return gray
+    return cv2.resize(gray, (width, round(h * width / w)), interpolation=cv2.INTER_AREA)
+
+
+def detect_sync_camera(raw_dir: Path, topic: str) -> FrameIds:
+    """Ids in every frame of the sync camera's topic, in capture-time order."""
+    detector = make_detector()
+    times, ids = [], []
+    for frame in read_session_images(raw_dir, topic):
+        gray = simplejpeg.decode_jpeg(frame.jpeg, colorspace="GRAY")[:, :, 0]
+        times.append(frame.log_time_ns)
+        ids.append(frame_id(detector, downscale(gray)))
+    order = np.argsort(np.asarray(times, np.int64), kind="stable")
+    return FrameIds(np.asarray(times, np.int64)[order], np.asarray(ids, np.int32)[order])
+
+
+def detect_gopro(chapters: list[Chapter], width: int = DETECT_WIDTH, workers: int = 2) -> FrameIds:
+    """Ids in every GoPro frame; detection overlaps decoding in `workers` threads."""
+    local = threading.local()
+
+    def work(gray: np.ndarray) -> int:
+        if not hasattr(local, "detector"):
+            local.detector = make_detector()
+        return frame_id(local.detector, downscale(gray, width))
+
+    times: list[float] = []
+    ids: list[int] = []
+    pending: deque = deque()
+    with ThreadPoolExecutor(workers) as pool:
+        for frame in iter_gray_frames(chapters):
+            while len(pending) >= 2 * workers:
+                ids.append(pending.popleft().result())
+            pending.append(pool.submit(work, frame.gray))
+            times.append(frame.time_s)
+        ids.extend(f.result() for f in pending)
+    return FrameIds(np.asarray(times, np.float64), np.asarray(ids, np.int32))

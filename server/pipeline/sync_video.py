@@ -1,0 +1,55 @@
+"""`vitamin-server sync-video OUT.mp4`: the /sync marker sequence as a video for a phone or
+tablet (H.264, plays anywhere). Each frame shows the marker the schedule has on screen at
+the frame's time, as large as the frame allows, on white; changes land on frame
+boundaries, at the random dwell times of `MarkerSchedule` (never a fixed period).
+"""
+
+from __future__ import annotations
+
+from fractions import Fraction
+from pathlib import Path
+
+import av
+import numpy as np
+
+from shared.sync_markers import MarkerSchedule, render_marker
+
+
+def render_sync_video(
+    out: Path,
+    duration_s: float,
+    seed: int,
+    dwell_ms: tuple[float, float] = (80, 160),
+    size: tuple[int, int] = (1280, 720),
+    fps: float = 60.0,
+) -> Path:
+    """Write the marker sequence of `MarkerSchedule.generate(duration_s, seed, dwell_ms)`."""
+    w, h = size
+    if w < 64 or h < 64 or w % 2 or h % 2:
+        raise ValueError(f"size must be even and at least 64x64, got {w}x{h}")
+    if duration_s <= 0 or fps <= 0:
+        raise ValueError("duration_s and fps must be positive")
+    schedule = MarkerSchedule.generate(duration_s, seed, dwell_ms)
+    side = min(w, h)
+    out = Path(out)
+    rate = Fraction(fps).limit_denominator(1001)
+    container = av.open(str(out), mode="w")
+    try:
+        stream = container.add_stream("libx264", rate=rate)
+        stream.width, stream.height, stream.pix_fmt = w, h, "yuv420p"
+        stream.options = {"preset": "veryfast", "crf": "18"}
+        canvas = np.full((h, w), 255, np.uint8)
+        y0, x0 = (h - side) // 2, (w - side) // 2
+        shown = None
+        for i in range(int(duration_s * fps)):
+            marker = schedule.marker_at(round(i / fps * 1e9))
+            if marker != shown:
+                canvas[y0 : y0 + side, x0 : x0 + side] = render_marker(marker, side)
+                shown = marker
+            frame = av.VideoFrame.from_ndarray(canvas, format="gray").reformat(format="yuv420p")
+            frame.pts, frame.time_base = i, 1 / rate
+            container.mux(stream.encode(frame))
+        container.mux(stream.encode(None))
+    finally:
+        container.close()
+    return out

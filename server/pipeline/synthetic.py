@@ -1,0 +1,428 @@
+"""Synthetic sessions with a known clock mapping, for tests, benchmarks and the demo.
+
+The sync screen (a `SyncScreen`) is rendered as each camera would film it: the screen in
+perspective in front of a dark background, blurred, with sensor noise, and every frame
+integrated over its exposure, so a frame taken mid-change is a blend of two markers. The
+sync camera runs on the session clock with timestamp jitter and dropped frames; the GoPro
+runs on its own clock: session_ns = offset_ns + (1 + drift_ppm 1e-6) * gopro_s * 1e9.
+
+The result is a real session folder (`raw/session.json`, `raw/segment_0000.mcap`,
+`raw/gopro/GX01nnnn.MP4`, more chapters when asked) that the pipeline reads like any other.
+With `dense_only_in_phases` only the sync phases are rendered (the clip then has a gap in
+its timestamps and the MCAP only sync-camera frames), so 30-minute sessions stay cheap.
+"""
+
+from __future__ import annotations
+
+import random
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from fractions import Fraction
+from functools import lru_cache
+from pathlib import Path
+
+import av
+import cv2
+import numpy as np
+import simplejpeg
+
+from server.pipeline.video import SHUTTER_TAG
+from shared.manifest import (
+    ClockInfo,
+    Episode,
+    SegmentInfo,
+    SessionManifest,
+    StreamInfo,
+    segment_name,
+    session_id_for,
+    write_manifest,
+)
+from shared.mcapio import SegmentWriter, file_sha256
+from shared.sync_markers import MarkerSchedule, SyncScreen, render_marker
+from shared.topics import STREAM_TOPICS, SYNC_IMAGE
+
+SESSION_EPOCH_NS = 1_765_620_000_000_000_000  # 2025-12-13, so timestamps read like dates
+MARKER_PX = 240  # marker (with quiet zone) in screen pixels before warping
+
+
+def video_rate(fps: float) -> Fraction:
+    """59.94 -> 60000/1001, 29.97 -> 30000/1001, 60 -> 60."""
+    ntsc = round(fps * 1.001)
+    if abs(fps - ntsc / 1.001) < 1e-3 and abs(fps - round(fps)) > 1e-3:
+        return Fraction(ntsc * 1000, 1001)
+    return Fraction(fps).limit_denominator(1000)
+
+
+class ScreenView:
+    """The sync screen as one camera films it, integrated over an exposure."""
+
+    def __init__(
+        self,
+        screen: SyncScreen,
+        size: tuple[int, int],
+        seed: int,
+        blur: float = 0.8,
+        noise: float = 3.0,
+    ) -> None:
+        self.screen = screen
+        self.size = size
+        self.blur = blur
+        rng = np.random.default_rng(seed)
+        self.homography = _pose(rng, size)
+        bank = rng.normal(0, noise, (4, size[1], size[0]))
+        self.noise_pos = [np.clip(n, 0, 255).astype(np.uint8) for n in bank]
+        self.noise_neg = [np.clip(-n, 0, 255).astype(np.uint8) for n in bank]
+        self.rng = rng
+        self._base = lru_cache(maxsize=6)(self._render_base)
+
+    def _render_base(self, marker: int | None) -> np.ndarray:
+        canvas = np.full((MARKER_PX, round(MARKER_PX * 1.6)), 250, np.uint8)
+        if marker is not None:
+            x0 = (canvas.shape[1] - MARKER_PX) // 2
+            canvas[:, x0 : x0 + MARKER_PX] = render_marker(marker, MARKER_PX)
+        warped = cv2.warpPerspective(
+            canvas, self.homography, self.size, flags=cv2.INTER_AREA, borderValue=40
+        )
+        return cv2.GaussianBlur(warped, (0, 0), self.blur) if self.blur > 0 else warped
+
+    def frame(self, t0_ns: int, t1_ns: int) -> np.ndarray:
+        """Grey image of an exposure over [t0, t1) session time."""
+        bounds = [t0_ns] + [t for t, _ in self.screen.changes_between(t0_ns + 1, t1_ns)] + [t1_ns]
+        img = None
+        acc_w = 0.0
+        for a, b in zip(bounds[:-1], bounds[1:], strict=True):
+            w = (b - a) / max(1, t1_ns - t0_ns)
+            base = self._base(self.screen.marker_at(a))
+            if img is None:
+                img = base
+            else:
+                img = cv2.addWeighted(img, acc_w / (acc_w + w), base, w / (acc_w + w), 0)
+            acc_w += w
+        k = int(self.rng.integers(len(self.noise_pos)))
+        return cv2.subtract(cv2.add(img, self.noise_pos[k]), self.noise_neg[k])
+
+
+def _pose(rng: np.random.Generator, size: tuple[int, int]) -> np.ndarray:
+    """A homography putting the screen canvas in view, turned and tilted a little."""
+    w, h = size
+    sw, sh = round(MARKER_PX * 1.6), MARKER_PX
+    side = h * rng.uniform(0.55, 0.7)
+    angle = rng.uniform(-0.25, 0.25)
+    centre = np.array([w / 2, h / 2]) + rng.uniform(-0.05, 0.05, 2) * [w, h]
+    half = np.array([[-0.8, -0.5], [0.8, -0.5], [0.8, 0.5], [-0.8, 0.5]]) * side
+    half = half + rng.uniform(-0.06, 0.06, (4, 2)) * side  # perspective
+    rot = np.array([[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]])
+    dst = (half @ rot.T + centre).astype(np.float32)
+    src = np.array([[0, 0], [sw, 0], [sw, sh], [0, sh]], np.float32)
+    return cv2.getPerspectiveTransform(src, dst)
+
+
+# --- GoPro ---------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class GoproClock:
+    """session_ns = offset_ns + scale * gopro_s * 1e9."""
+
+    offset_ns: int
+    drift_ppm: float
+
+    @property
+    def scale(self) -> float:
+        return 1 + self.drift_ppm * 1e-6
+
+    def session_ns(self, gopro_s: float) -> int:
+        return self.offset_ns + round(self.scale * gopro_s * 1e9)
+
+
+def _open_writer(path: Path, size: tuple[int, int], rate: Fraction, shutter_s: float):
+    container = av.open(str(path), mode="w", format="mp4")
+    container.metadata["comment"] = f"vitamin synthetic GoPro {SHUTTER_TAG}{shutter_s:.9f}"
+    stream = container.add_stream("libx264", rate=rate)
+    stream.width, stream.height = size
+    stream.pix_fmt = "yuv420p"
+    stream.options = {"preset": "ultrafast", "tune": "zerolatency", "crf": "20"}
+    return container, stream
+
+
+def _encode(container, stream, gray: np.ndarray, index: int) -> None:
+    """Encode frame `index` of the chapter (pts in frame periods, the codec's time base)."""
+    frame = av.VideoFrame.from_ndarray(gray, format="gray").reformat(format="yuv420p")
+    frame.pts = index
+    frame.time_base = 1 / stream.codec_context.framerate
+    container.mux(stream.encode(frame))
+
+
+def write_gopro_chapters(
+    frames: Iterator[tuple[int, np.ndarray]],
+    out_dir: Path,
+    size: tuple[int, int],
+    fps: float,
+    shutter_s: float,
+    recording: int = 1,
+    chapter_frames: int | None = None,
+) -> list[Path]:
+    """Encode (frame index, grey image) pairs as GoPro chapters GX01nnnn.MP4, GX02nnnn.MP4..."""
+    rate = video_rate(fps)
+    paths: list[Path] = []
+    container = stream = None
+    chapter_start = 0
+    for index, gray in frames:
+        if container is None or (chapter_frames and index - chapter_start >= chapter_frames):
+            if container is not None:
+                container.mux(stream.encode(None))
+                container.close()
+                chapter_start += chapter_frames
+            paths.append(Path(out_dir) / f"GX{len(paths) + 1:02d}{recording:04d}.MP4")
+            container, stream = _open_writer(paths[-1], size, rate, shutter_s)
+        _encode(container, stream, gray, index - chapter_start)
+    if container is not None:
+        container.mux(stream.encode(None))
+        container.close()
+    return paths
+
+
+def gopro_frames(
+    screen: SyncScreen,
+    clock: GoproClock,
+    n_frames: int,
+    *,
+    size: tuple[int, int],
+    fps: float,
+    exposure_s: float,
+    seed: int,
+    keep: list[tuple[int, int]] | None = None,
+) -> Iterator[tuple[int, np.ndarray]]:
+    """(index, image) of GoPro frames whose session time is in one of `keep` (all if None)."""
+    view = ScreenView(screen, size, seed)
+    rate = float(video_rate(fps))
+    for i in range(n_frames):
+        t0 = clock.session_ns(i / rate)
+        if keep is not None and not any(a <= t0 < b for a, b in keep):
+            continue
+        yield i, view.frame(t0, t0 + round(exposure_s * clock.scale * 1e9))
+
+
+def render_gopro_clip(
+    screen: SyncScreen,
+    out: Path,
+    *,
+    session_start_ns: int,
+    session_stop_ns: int,
+    offset_ns: int,
+    drift_ppm: float,
+    size: tuple[int, int] = (960, 720),
+    fps: float = 59.94,
+    exposure_s: float = 1 / 240,
+    seed: int = 0,
+) -> Path:
+    """A GoPro clip filming `screen` from `session_start_ns` to `session_stop_ns`.
+
+    The clip's time 0 is session time `offset_ns`; its clock runs `drift_ppm` fast. `out`
+    is the file to write (one chapter).
+    """
+    clock = GoproClock(offset_ns, drift_ppm)
+    first = max(0, int(np.ceil((session_start_ns - offset_ns) / clock.scale * 1e-9 * fps)))
+    n = int((session_stop_ns - offset_ns) / clock.scale * 1e-9 * float(video_rate(fps)))
+    frames = gopro_frames(screen, clock, n, size=size, fps=fps, exposure_s=exposure_s, seed=seed)
+    shifted = ((i - first, img) for i, img in frames if i >= first)
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp_dir = out.parent
+    (path,) = write_gopro_chapters(shifted, tmp_dir, size, fps, exposure_s, recording=9999)
+    path.replace(out)
+    return out
+
+
+# --- a whole session -------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class SessionSpec:
+    seed: int = 0
+    duration_s: float = 40.0
+    phase_s: float = 10.0
+    end_phase: bool = True
+    drift_ppm: float = 50.0
+    gopro_delay_s: float = 1.5  # GoPro time 0 is this long after the session started
+    gopro_size: tuple[int, int] = (320, 240)
+    gopro_fps: float = 59.94
+    gopro_exposure_s: float = 1 / 240
+    chapter_frames: int | None = None
+    pi_size: tuple[int, int] = (320, 240)
+    pi_fps: float = 30.0
+    pi_exposure_us: int | None = 3000
+    pi_jitter_s: float = 1e-4
+    pi_drop_rate: float = 0.01
+    tactile: bool = True
+    dense_only_in_phases: bool = False
+    dwell_ms: tuple[float, float] = (80.0, 160.0)
+    episodes: tuple[tuple[float, float], ...] = ()  # (start, stop) seconds after start
+
+
+@dataclass
+class SyntheticSession:
+    session_dir: Path  # <root>/sessions/<id>, holding raw/
+    screen: SyncScreen
+    clock: GoproClock
+    session_start_ns: int
+    gopro_frames: int
+    gopro_fps: float
+    spec: SessionSpec
+    episode_ns: list[tuple[int, int]] = field(default_factory=list)
+
+    def true_session_ns(self, gopro_s: np.ndarray) -> np.ndarray:
+        return self.clock.offset_ns + self.clock.scale * np.asarray(gopro_s) * 1e9
+
+
+def _screen(spec: SessionSpec, start_ns: int) -> SyncScreen:
+    windows = [
+        (start_ns + 500_000_000, MarkerSchedule.generate(spec.phase_s, spec.seed, spec.dwell_ms))
+    ]
+    if spec.end_phase:
+        t = start_ns + round((spec.duration_s - spec.phase_s - 0.5) * 1e9)
+        windows.append((t, MarkerSchedule.generate(spec.phase_s, spec.seed + 7919, spec.dwell_ms)))
+    return SyncScreen(tuple(windows))
+
+
+def _phase_spans(screen: SyncScreen, margin_ns: int = 300_000_000) -> list[tuple[int, int]]:
+    return [(s - margin_ns, s + sch.end_ns + margin_ns) for s, sch in screen.windows]
+
+
+def _pi_times(spec: SessionSpec, start_ns: int, rng: random.Random) -> list[tuple[int, int]]:
+    """(true exposure start, logged timestamp) of the sync camera's frames."""
+    period = 1e9 / spec.pi_fps
+    phase = rng.uniform(0, period)
+    out = []
+    for k in range(int(spec.duration_s * spec.pi_fps)):
+        if rng.random() < spec.pi_drop_rate:
+            continue
+        t = start_ns + round(phase + k * period)
+        out.append((t, t + round(rng.gauss(0, spec.pi_jitter_s * 1e9))))
+    return out
+
+
+def _write_mcap(
+    path: Path,
+    spec: SessionSpec,
+    screen: SyncScreen,
+    start_ns: int,
+    spans: list[tuple[int, int]] | None,
+    episodes: list[tuple[int, int]],
+) -> dict[str, int]:
+    rng = random.Random(spec.seed)
+    view = ScreenView(screen, spec.pi_size, spec.seed + 1)
+    exposure_ns = round((spec.pi_exposure_us or 0.5e6 / spec.pi_fps) * 1e3)
+    counts = {"sync": 0, "tactile_left": 0, "tactile_right": 0}
+    tactile = {n: _tactile_jpeg(n) for n in ("tactile_left", "tactile_right")}
+    writer = SegmentWriter(path)
+    events = sorted(
+        [(a, i, "start") for i, (a, _) in enumerate(episodes)]
+        + [(b, i, "stop") for i, (_, b) in enumerate(episodes)]
+    )
+    for true_ns, log_ns in _pi_times(spec, start_ns, rng):
+        while events and events[0][0] <= log_ns:
+            t, i, ev = events.pop(0)
+            writer.write_episode_event(i, ev, t)
+        if spans is None or any(a <= true_ns < b for a, b in spans):
+            jpeg = simplejpeg.encode_jpeg(
+                view.frame(true_ns, true_ns + exposure_ns)[:, :, None],
+                quality=85,
+                colorspace="GRAY",
+            )
+            writer.write_image(SYNC_IMAGE, jpeg, log_ns, log_ns + 2_000_000)
+            counts["sync"] += 1
+        if spec.tactile:
+            for name, jpeg in tactile.items():
+                t = log_ns + round(rng.uniform(-2e6, 2e6))
+                writer.write_image(STREAM_TOPICS[name], jpeg, t, t + 2_000_000)
+                counts[name] += 1
+    for t, i, ev in events:
+        writer.write_episode_event(i, ev, t)
+    writer.close()
+    return counts
+
+
+def _tactile_jpeg(name: str) -> bytes:
+    img = np.zeros((60, 80, 3), np.uint8)
+    img[:, :, 0 if name.endswith("left") else 2] = 180
+    return simplejpeg.encode_jpeg(img, quality=80)
+
+
+def generate_session(root: Path, spec: SessionSpec) -> SyntheticSession:
+    """Write a synthetic session under `root/sessions/<id>/raw/` and return its truth."""
+    start_ns = SESSION_EPOCH_NS + spec.seed * 86_400_000_000_000
+    started_at = datetime.fromtimestamp(start_ns / 1e9, UTC)
+    session_id = session_id_for("pi-synth", started_at)
+    raw = Path(root) / "sessions" / session_id / "raw"
+    (raw / "gopro").mkdir(parents=True, exist_ok=False)
+    screen = _screen(spec, start_ns)
+    spans = _phase_spans(screen) if spec.dense_only_in_phases else None
+    episodes = [(start_ns + round(a * 1e9), start_ns + round(b * 1e9)) for a, b in spec.episodes]
+    seg = raw / segment_name(0)
+    counts = _write_mcap(seg, spec, screen, start_ns, spans, episodes)
+    clock = GoproClock(start_ns + round(spec.gopro_delay_s * 1e9), spec.drift_ppm)
+    n = int((spec.duration_s - spec.gopro_delay_s) * float(video_rate(spec.gopro_fps)))
+    frames = gopro_frames(
+        screen,
+        clock,
+        n,
+        size=spec.gopro_size,
+        fps=spec.gopro_fps,
+        exposure_s=spec.gopro_exposure_s,
+        seed=spec.seed + 2,
+        keep=spans,
+    )
+    write_gopro_chapters(
+        frames,
+        raw / "gopro",
+        spec.gopro_size,
+        spec.gopro_fps,
+        spec.gopro_exposure_s,
+        recording=1 + spec.seed % 9000,
+        chapter_frames=spec.chapter_frames,
+    )
+    _write_session_manifest(raw, session_id, started_at, start_ns, spec, counts, episodes, seg)
+    return SyntheticSession(
+        raw.parent, screen, clock, start_ns, n, float(video_rate(spec.gopro_fps)), spec, episodes
+    )
+
+
+def _write_session_manifest(
+    raw, session_id, started_at, start_ns, spec, counts, episodes, seg
+) -> None:
+    streams = [
+        StreamInfo(
+            name="sync",
+            topic=SYNC_IMAGE,
+            width=spec.pi_size[0],
+            height=spec.pi_size[1],
+            fps=spec.pi_fps,
+            exposure_us=spec.pi_exposure_us,
+            frames=counts["sync"],
+        )
+    ]
+    if spec.tactile:
+        streams += [
+            StreamInfo(
+                name=n,
+                topic=STREAM_TOPICS[n],
+                width=80,
+                height=60,
+                fps=spec.pi_fps,
+                frames=counts[n],
+            )
+            for n in ("tactile_left", "tactile_right")
+        ]
+    manifest = SessionManifest(
+        session_id=session_id,
+        device_id="pi-synth",
+        started_at=started_at,
+        ended_at=datetime.fromtimestamp(start_ns / 1e9 + spec.duration_s, UTC),
+        clock=ClockInfo(realtime_minus_monotonic_ns=start_ns - 1_000_000_000),
+        streams=streams,
+        episodes=[Episode(index=i, start_ns=a, stop_ns=b) for i, (a, b) in enumerate(episodes)],
+        segments=[SegmentInfo(file=seg.name, sha256=file_sha256(seg), bytes=seg.stat().st_size)],
+    )
+    write_manifest(raw, manifest)

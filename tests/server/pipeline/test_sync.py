@@ -1,0 +1,148 @@
+"""The aligner on synthetic sessions with a known clock mapping."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from server.pipeline.sync import SyncError, align, run_sync
+from server.pipeline.sync_detect import FrameIds
+from server.pipeline.synthetic import SessionSpec, generate_session, render_gopro_clip
+
+PI_EXPOSURE = (0.003, 0.003, "test")
+GP_EXPOSURE = (1 / 240, 1 / 240, "test")
+MAX_ERROR_MS = 3.0  # the benchmark's worst case for these phase lengths is about 1.3 ms
+
+
+def frame_errors_ms(result, session) -> np.ndarray:
+    t = np.arange(session.gopro_frames) / session.gopro_fps
+    return (np.asarray(result.session_ns(t)) - session.true_session_ns(t)) / 1e6
+
+
+def test_two_phases_recover_offset_and_drift(two_phase):
+    result = run_sync(two_phase.session.session_dir)
+    err = frame_errors_ms(result, two_phase.session)
+    assert np.abs(err).max() < MAX_ERROR_MS
+    assert result.drift_known
+    assert len(result.windows) == 2
+    assert abs(result.drift_ppm - two_phase.session.clock.drift_ppm) < 100
+    assert result.n_matches >= 100 and result.n_rejected <= 3
+    assert result.gopro.exposure_source == "comment tag shutter_s"
+    written = json.loads((two_phase.session.session_dir / "derived" / "sync.json").read_text())
+    for key in ("scale", "offset_ns", "drift_ppm", "n_matches", "residual_rms_ms",
+                "residual_max_ms", "drift_known", "windows", "residuals"):  # fmt: skip
+        assert key in written
+    assert {"t_s", "residual_ms"} <= set(written["residuals"][0])
+    # the error bound the fit reports holds
+    assert np.abs(err).max() <= result.feasible_width_ms
+
+
+def test_one_phase_says_drift_unknown(one_phase):
+    result = run_sync(one_phase.session.session_dir)
+    assert not result.drift_known
+    assert result.scale == 1.0 and result.drift_ppm == 0.0
+    assert len(result.windows) == 1
+    # within the phase, an unknown 40 ppm drift costs well under a millisecond
+    lo, hi = result.windows[0].gopro_start_s, result.windows[0].gopro_stop_s
+    t = np.arange(one_phase.session.gopro_frames) / one_phase.session.gopro_fps
+    inside = (t >= lo) & (t <= hi)
+    err = frame_errors_ms(result, one_phase.session)[inside]
+    assert np.abs(err).max() < MAX_ERROR_MS
+
+
+def _shifted(frames: FrameIds, shift_ns: int) -> FrameIds:
+    return FrameIds(frames.times + shift_ns, frames.ids)
+
+
+def test_any_coarse_offset(two_phase):
+    """The session clock can be hours away from GoPro time: the mapping just moves."""
+    base = align(two_phase.pi, two_phase.gp, PI_EXPOSURE, GP_EXPOSURE)
+    shift = 5 * 3600 * 10**9 + 123_456_789
+    moved = align(_shifted(two_phase.pi, shift), two_phase.gp, PI_EXPOSURE, GP_EXPOSURE)
+    assert abs(moved.offset_ns - base.offset_ns - shift) < 1000
+    assert moved.scale == pytest.approx(base.scale, abs=1e-12)
+
+
+def test_robust_to_missed_and_spurious_detections(two_phase):
+    rng = np.random.default_rng(5)
+    ids = two_phase.gp.ids.copy()
+    spurious = rng.random(len(ids)) < 0.03
+    ids[spurious] = rng.integers(100, 1000, spurious.sum())
+    missed = rng.random(len(ids)) < 0.10
+    ids[missed] = -1
+    gp = FrameIds(two_phase.gp.times, ids)
+    result = align(two_phase.pi, gp, PI_EXPOSURE, GP_EXPOSURE)
+    assert np.abs(frame_errors_ms(result, two_phase.session)).max() < MAX_ERROR_MS
+
+
+def test_known_exposure_tightens_the_fit(two_phase):
+    known = align(two_phase.pi, two_phase.gp, PI_EXPOSURE, GP_EXPOSURE)
+    unknown = align(two_phase.pi, two_phase.gp, (0.0, 1 / 30, "?"), (0.0, 1 / 59.94, "?"))
+    assert known.feasible_width_ms < unknown.feasible_width_ms
+    assert known.uncertainty_ms < unknown.uncertainty_ms
+
+
+def _jittered(frames: FrameIds, fraction: float, amplitude_ms: int, seed: int) -> FrameIds:
+    rng = np.random.default_rng(seed)
+    times = frames.times.copy()
+    bad = rng.random(len(times)) < fraction
+    times[bad] += rng.integers(-amplitude_ms * 10**6, amplitude_ms * 10**6, bad.sum())
+    order = np.argsort(times)
+    return FrameIds(times[order], frames.ids[order])
+
+
+def test_refuses_timestamps_that_are_not_capture_times(two_phase):
+    """A third of the frames stamped up to 10 ms late or early (software receive times)."""
+    with pytest.raises(SyncError, match="not capture times"):
+        align(_jittered(two_phase.pi, 0.35, 10, 7), two_phase.gp, PI_EXPOSURE, GP_EXPOSURE)
+
+
+def test_a_few_bad_timestamps_do_not_move_the_fit(two_phase):
+    pi = _jittered(two_phase.pi, 0.05, 40, 8)
+    result = align(pi, two_phase.gp, PI_EXPOSURE, GP_EXPOSURE)
+    assert np.abs(frame_errors_ms(result, two_phase.session)).max() < MAX_ERROR_MS
+
+
+def test_refuses_contradicting_phases(two_phase):
+    """The GoPro's second phase 200 ms off its first (a frame gap between chapters)."""
+    times = two_phase.gp.times.copy()
+    times[times > times[-1] / 2] += 0.2
+    gp = FrameIds(times, two_phase.gp.ids)
+    with pytest.raises(SyncError, match="contradict"):
+        align(two_phase.pi, gp, PI_EXPOSURE, GP_EXPOSURE)
+
+
+def test_refuses_without_common_sync_phase(tmp_path, one_phase):
+    """A GoPro clip of another screen (another seed) shares no marker changes."""
+    spec = SessionSpec(seed=99, duration_s=12.0, phase_s=9.0, end_phase=False, tactile=False)
+    other = generate_session(tmp_path / "other", spec)
+    session = tmp_path / "mixed"
+    shutil.copytree(one_phase.session.session_dir / "raw", session / "raw")
+    for clip in (session / "raw" / "gopro").iterdir():
+        clip.unlink()
+    for clip in (other.session_dir / "raw" / "gopro").iterdir():
+        shutil.copy(clip, session / "raw" / "gopro" / clip.name)
+    with pytest.raises(SyncError, match="no usable sync phase"):
+        run_sync(session)
+
+
+def test_refuses_without_markers(tmp_path, one_phase):
+    """A GoPro clip that never shows the screen."""
+    session = tmp_path / "blank"
+    shutil.copytree(one_phase.session.session_dir / "raw", session / "raw")
+    for clip in (session / "raw" / "gopro").iterdir():
+        clip.unlink()
+    render_gopro_clip(
+        one_phase.session.screen,
+        session / "raw" / "gopro" / "GX010001.MP4",
+        session_start_ns=one_phase.session.session_start_ns + 10**10,  # after the phase
+        session_stop_ns=one_phase.session.session_start_ns + 12 * 10**9,
+        offset_ns=one_phase.session.session_start_ns,
+        drift_ppm=0.0,
+        size=(160, 120),
+    )
+    with pytest.raises(SyncError, match="no usable sync phase"):
+        run_sync(session)
