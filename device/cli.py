@@ -1,4 +1,4 @@
-"""`vitamin-device`: record | status | recover | cameras | schema."""
+"""`vitamin-device`: record | upload | status | recover | cameras | schema."""
 
 from __future__ import annotations
 
@@ -58,22 +58,59 @@ def record(config: Path | None = CONFIG_OPTION) -> None:
 
 @app.command()
 def status(config: Path | None = CONFIG_OPTION) -> None:
-    """Print the running recorder's state as JSON (exit 1 when it is not running)."""
+    """Print the running recorder's state and the upload backlog as JSON (exit 1 when the
+    recorder is not running)."""
     from device.status import read_status
+    from device.uploader import backlog
 
     cfg = _config(config)
     current = read_status(cfg.status_path)
+    pending = backlog(cfg.data_dir).model_dump() if cfg.data_dir.exists() else None
     if current is None:
         free = shutil.disk_usage(cfg.data_dir).free if cfg.data_dir.exists() else None
         typer.echo(
             json.dumps(
-                {"running": False, "status_file": str(cfg.status_path), "free_bytes": free},
+                {
+                    "running": False,
+                    "status_file": str(cfg.status_path),
+                    "free_bytes": free,
+                    "upload_backlog": pending,
+                },
                 indent=2,
             )
         )
         raise typer.Exit(1)
-    typer.echo(current.model_dump_json(indent=2))
+    typer.echo(json.dumps({**current.model_dump(mode="json"), "upload_backlog": pending}, indent=2))
     raise typer.Exit(0 if current.running else 1)
+
+
+@app.command()
+def upload(
+    config: Path | None = CONFIG_OPTION,
+    once: bool = typer.Option(False, "--once", help="upload what is pending, then exit"),
+) -> None:
+    """Upload finished segments and manifests to the server (daemon, systemd Type=notify)."""
+    import logging
+
+    from device.uploader import run_daemon, upload_pending
+
+    cfg = _config(config)
+    if cfg.server.url is None or cfg.server.token is None:
+        _fail("set server.url and server.token in the config to upload")
+    url, token = str(cfg.server.url), cfg.server.token.get_secret_value()
+    options = {
+        "delete_confirmed": cfg.server.delete_after_upload,
+        "free_space_floor": int(cfg.thresholds.free_space_warn),
+    }
+    if not once:
+        logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+        run_daemon(cfg.data_dir, url, token, **options)
+        return
+    with Progress(SpinnerColumn(), TextColumn("uploading"), console=err, transient=True):
+        report = upload_pending(cfg.data_dir, url, token, **options)
+    typer.echo(report.model_dump_json(indent=2))
+    if report.errors:
+        _fail(report.errors[0])
 
 
 @app.command()

@@ -100,6 +100,9 @@ class PinsConfig(_Strict):
 class ServerConfig(_Strict):
     url: AnyHttpUrl | None = None
     token: SecretStr | None = None
+    delete_after_upload: bool = Field(
+        default=False, description="delete a session once the server confirmed every file"
+    )
 
 
 class Thresholds(_Strict):
