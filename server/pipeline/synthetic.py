@@ -39,7 +39,7 @@ from shared.manifest import (
     write_manifest,
 )
 from shared.mcapio import SegmentWriter, file_sha256
-from shared.sync_markers import MarkerSchedule, SyncScreen, render_marker
+from shared.sync_markers import FINGER_DICTIONARY, MarkerSchedule, SyncScreen, render_marker
 from shared.topics import STREAM_TOPICS, SYNC_IMAGE
 
 SESSION_EPOCH_NS = 1_765_620_000_000_000_000  # 2025-12-13, so timestamps read like dates
@@ -426,3 +426,66 @@ def _write_session_manifest(
         segments=[SegmentInfo(file=seg.name, sha256=file_sha256(seg), bytes=seg.stat().st_size)],
     )
     write_manifest(raw, manifest)
+
+
+# --- finger markers ------------------------------------------------------------------
+
+
+def render_finger_frame(
+    width_m: float,
+    fisheye,
+    *,
+    ids: tuple[int, int] = (0, 1),
+    marker_m: float = 0.016,
+    depth_m: float = 0.072,
+    drop: tuple[bool, bool] = (False, False),
+) -> np.ndarray:
+    """A fisheye frame with the two finger markers `width_m` apart (x), facing the camera.
+
+    `fisheye` is a `server.pipeline.gripper.Fisheye`; `drop` hides the left/right marker.
+    """
+    w, h = fisheye.size
+    img = np.full((h, w), 90, np.uint8)
+    side = marker_m * 8 / 6  # the rendered square includes one module of quiet zone
+    for marker_id, x, hidden in zip(ids, (-width_m / 2, width_m / 2), drop, strict=True):
+        if hidden:
+            continue
+        half = side / 2
+        corners = np.array(
+            [[x - half, 0.025 - half, depth_m], [x + half, 0.025 - half, depth_m],
+             [x + half, 0.025 + half, depth_m], [x - half, 0.025 + half, depth_m]],
+            np.float64,
+        ).reshape(1, 4, 3)  # fmt: skip
+        pts, _ = cv2.fisheye.projectPoints(corners, np.zeros(3), np.zeros(3), fisheye.K, fisheye.D)
+        tile = render_finger_marker(marker_id)
+        n = tile.shape[0]
+        src = np.array([[0, 0], [n, 0], [n, n], [0, n]], np.float32)
+        hmg = cv2.getPerspectiveTransform(src, pts.reshape(4, 2).astype(np.float32))
+        warped = cv2.warpPerspective(tile, hmg, (w, h), flags=cv2.INTER_AREA)
+        mask = cv2.warpPerspective(np.full_like(tile, 255), hmg, (w, h))
+        img = np.where(mask > 127, warped, img)
+    return cv2.GaussianBlur(img, (0, 0), 0.7)
+
+
+@lru_cache(maxsize=8)
+def render_finger_marker(marker_id: int) -> np.ndarray:
+    return render_marker(marker_id, 400, FINGER_DICTIONARY)
+
+
+def render_gripper_clip(
+    out_dir: Path,
+    widths_m: list[float],
+    fisheye,
+    *,
+    hidden: dict[int, tuple[bool, bool]] | None = None,
+    fps: float = 59.94,
+    recording: int = 1,
+) -> list[Path]:
+    """A GoPro clip of the finger markers at the given widths, one frame per width."""
+    hidden = hidden or {}
+    Path(out_dir).mkdir(parents=True, exist_ok=True)
+    frames = (
+        (i, render_finger_frame(wm, fisheye, drop=hidden.get(i, (False, False))))
+        for i, wm in enumerate(widths_m)
+    )
+    return write_gopro_chapters(frames, out_dir, fisheye.size, fps, 1 / 240, recording)

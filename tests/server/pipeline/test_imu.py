@@ -1,0 +1,50 @@
+"""GoPro IMU from the real HERO5 file's GPMF track."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from server.pipeline.imu import IMU_JSON, IMU_NPZ, ImuError, gopro_shutter_s, run_imu
+from server.pipeline.video import probe_chapters
+
+
+@pytest.fixture(scope="module")
+def hero5(shared_data):
+    return shared_data / "gopro" / "karma_hero5.mp4"
+
+
+def test_imu_from_real_hero5(hero5, tmp_path):
+    chapters = probe_chapters([hero5])
+    summary = run_imu(chapters, tmp_path)
+    data = np.load(tmp_path / IMU_NPZ)
+    t, accel, gyro = data["t_s"], data["accel"], data["gyro"]
+    assert summary.samples == len(t) > 1000
+    assert accel.shape == gyro.shape == (len(t), 3)
+    # in the video's time base: starts at 0, ends with the video, increasing
+    assert 0 <= t[0] < 0.1
+    assert abs(t[-1] - chapters[0].duration_s) < 0.5
+    assert np.all(np.diff(t) >= 0)
+    # an accelerometer on a drone in flight reads about one g on average
+    g = np.linalg.norm(accel.mean(axis=0))
+    assert 8.0 < g < 11.5
+    # gyro in rad/s: the first GPMF sample is (172, 70, 125) / scale 3755, axes reordered
+    expected = np.sort(np.array([172, 70, 125]) / 3755)
+    assert np.allclose(np.sort(np.abs(gyro[0])), expected, atol=1e-4)
+    assert summary.camera and "HERO5" in summary.camera
+    assert json.loads((tmp_path / IMU_JSON).read_text())["samples"] == len(t)
+
+
+def test_shutter_from_gpmf(hero5):
+    shutter = gopro_shutter_s(hero5)
+    assert shutter == pytest.approx(0.00487, abs=1e-4)
+
+
+def test_video_without_telemetry(tmp_path, one_phase):
+    clip = next((one_phase.session.session_dir / "raw" / "gopro").iterdir())
+    assert gopro_shutter_s(clip) is None
+    with pytest.raises(ImuError, match="telemetry"):
+        run_imu(probe_chapters([clip]), tmp_path)
+    assert not (tmp_path / IMU_NPZ).exists()

@@ -1,0 +1,128 @@
+"""process_session end to end: stages, episodes.json, frame tables, idempotency, refusal."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+
+import numpy as np
+import pytest
+
+from server.pipeline.episodes import stream_times
+from server.pipeline.process import ProcessingError, process_session, render_summary_text
+from server.pipeline.video import frame_times, probe_chapters, session_gopro_files
+
+MAX_ERROR_S = 0.003
+
+
+@pytest.fixture(scope="module")
+def processed(two_phase, tmp_path_factory):
+    """A private copy of the two-phase session, processed once."""
+    session_dir = tmp_path_factory.mktemp("proc") / "sessions" / two_phase.session.session_dir.name
+    shutil.copytree(two_phase.session.session_dir / "raw", session_dir / "raw")
+    progress: list[tuple[float, str]] = []
+    summary = process_session(session_dir, lambda f, m: progress.append((f, m)))
+    return session_dir, summary, progress
+
+
+def test_first_run_runs_every_stage(processed):
+    _, summary, progress = processed
+    status = {r.name: r.status for r in summary.stages}
+    assert status == {"sync": "ran", "imu": "skipped", "episodes": "ran", "gripper": "skipped"}
+    assert [f for f, _ in progress] == sorted(f for f, _ in progress)
+    assert progress[-1][0] == 1.0
+    text = render_summary_text(summary)
+    assert "2 of 2 valid" in text and "drift" in text
+    assert json.loads(summary.model_dump_json())["sync"]["drift_known"] is True
+
+
+def test_episode_times_match_the_truth(processed, two_phase):
+    session_dir, _, _ = processed
+    truth = two_phase.session
+    episodes = json.loads((session_dir / "derived" / "episodes.json").read_text())
+    assert [e["index"] for e in episodes] == [0, 1]
+    for e, (start_ns, stop_ns) in zip(episodes, truth.episode_ns, strict=True):
+        assert (e["start_ns"], e["stop_ns"]) == (start_ns, stop_ns)
+        true_start = (start_ns - truth.clock.offset_ns) / truth.clock.scale / 1e9
+        true_stop = (stop_ns - truth.clock.offset_ns) / truth.clock.scale / 1e9
+        assert abs(e["gopro_start_s"] - true_start) < MAX_ERROR_S
+        assert abs(e["gopro_stop_s"] - true_stop) < MAX_ERROR_S
+        assert e["valid"] and e["reason"] == ""
+
+
+def test_frame_ranges_across_chapters(processed):
+    session_dir, _, _ = processed
+    raw = session_dir / "raw"
+    chapters = probe_chapters(session_gopro_files(raw))
+    assert len(chapters) == 2
+    times = frame_times(chapters)
+    episodes = json.loads((session_dir / "derived" / "episodes.json").read_text())
+    second = episodes[1]
+    # episode 1 crosses from chapter 1 into chapter 2
+    assert [c["file"] for c in second["gopro_chapters"]] == [c.path.name for c in chapters]
+    first, last = second["gopro_first_frame"], second["gopro_last_frame"]
+    assert times[first] >= second["gopro_start_s"] > times[first - 1]
+    assert times[last] <= second["gopro_stop_s"] < times[last + 1]
+    covered = sum(c["last_frame"] - c["first_frame"] + 1 for c in second["gopro_chapters"])
+    assert covered == last - first + 1
+    assert second["gopro_chapters"][1]["first_frame"] == 0
+    assert second["gopro_chapters"][0]["last_frame"] == chapters[0].frames - 1
+
+
+def test_tactile_frames_matched_to_gopro_frames(processed):
+    session_dir, _, _ = processed
+    raw = session_dir / "raw"
+    sync = json.loads((session_dir / "derived" / "sync.json").read_text())
+    streams = stream_times(raw, {"tactile_left": "/tactile/left/image"})
+    left = streams["tactile_left"]
+    episode = json.loads((session_dir / "derived" / "episodes.json").read_text())[0]
+    table = np.load(session_dir / "derived" / episode["frames_file"])
+    n = episode["gopro_last_frame"] - episode["gopro_first_frame"] + 1
+    assert len(table["gopro_frame"]) == n
+    aligned = sync["offset_ns"] + sync["scale"] * table["gopro_t_s"] * 1e9
+    assert np.all(np.abs(table["session_ns"] - aligned) < 1000)
+    # brute force: the nearest tactile frame of every GoPro frame
+    brute = np.abs(left[None, :].astype(np.float64) - aligned[:, None]).argmin(axis=1)
+    assert np.array_equal(table["tactile_left_index"], brute)
+    dt = (left[brute] - aligned) / 1e6
+    assert np.allclose(table["tactile_left_dt_ms"], dt, atol=1e-3)
+    rng = episode["streams"]["tactile_left"]
+    inside = (left >= episode["start_ns"]) & (left <= episode["stop_ns"])
+    assert rng["frames"] == inside.sum()
+    assert rng["first_frame"] == np.flatnonzero(inside)[0]
+
+
+def test_second_run_skips_unchanged_stages_and_reruns_changed(processed):
+    session_dir, first, _ = processed
+    again = process_session(session_dir)
+    assert {r.name: r.status for r in again.stages}["sync"] == "unchanged"
+    assert {r.name: r.status for r in again.stages}["episodes"] == "unchanged"
+    assert again.sync == first.sync
+    segment = next((session_dir / "raw").glob("segment_*.mcap"))
+    st = segment.stat()
+    os.utime(segment, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
+    third = process_session(session_dir)
+    status = {r.name: r.status for r in third.stages}
+    assert status["sync"] == "ran" and status["episodes"] == "ran"
+    assert third.sync == first.sync  # same inputs, same result: the stage is deterministic
+
+
+def test_refusal_is_a_processing_error_and_keeps_raw(tmp_path, one_phase):
+    session_dir = tmp_path / "sessions" / "s"
+    shutil.copytree(one_phase.session.session_dir / "raw", session_dir / "raw")
+    for clip in (session_dir / "raw" / "gopro").iterdir():
+        clip.unlink()
+    before = sorted(p.name for p in (session_dir / "raw").iterdir())
+    with pytest.raises(ProcessingError, match="no GoPro video"):
+        process_session(session_dir)
+    assert sorted(p.name for p in (session_dir / "raw").iterdir()) == before
+    assert not (session_dir / "derived" / "sync.json").exists()
+
+
+def test_unreadable_manifest_is_a_processing_error(tmp_path):
+    session_dir = tmp_path / "sessions" / "s"
+    (session_dir / "raw").mkdir(parents=True)
+    (session_dir / "raw" / "session.json").write_text("{not json")
+    with pytest.raises(ProcessingError, match="not valid JSON"):
+        process_session(session_dir)
