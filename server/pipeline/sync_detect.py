@@ -41,8 +41,9 @@ class FrameIds:
 
 def make_detector() -> cv2.aruco.ArucoDetector:
     params = cv2.aruco.DetectorParameters()
-    params.adaptiveThreshWinSizeMin = 5
-    params.adaptiveThreshWinSizeMax = 25
+    # two threshold windows instead of OpenCV's three: the marker is large and sharp-edged
+    params.adaptiveThreshWinSizeMin = 7
+    params.adaptiveThreshWinSizeMax = 17
     params.adaptiveThreshWinSizeStep = 10
     params.minMarkerPerimeterRate = 0.1  # the sync marker fills much of the view
     dictionary = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_1000)
@@ -62,7 +63,9 @@ def downscale(gray: np.ndarray, width: int = DETECT_WIDTH) -> np.ndarray:
     h, w = gray.shape
     if w <= width:
         return gray
-    return cv2.resize(gray, (width, round(h * width / w)), interpolation=cv2.INTER_AREA)
+    # bilinear, not INTER_AREA: area averaging at a non-integer factor costs ~10x more at 2.7K
+    # and the marker's modules stay many pixels wide either way
+    return cv2.resize(gray, (width, round(h * width / w)), interpolation=cv2.INTER_LINEAR)
 
 
 def detect_sync_camera(raw_dir: Path, topic: str) -> FrameIds:

@@ -1,0 +1,167 @@
+"""Alignment benchmark (issue 4): accuracy over seeded synthetic sessions, and marker
+detection throughput against PyAV decode alone of the same 2704x2028 59.94 fps clip.
+
+    python -m bench.bench_sync [--quick] [--skip-throughput] [--skip-accuracy]
+
+Accuracy: sessions of 1 to 30 minutes, GoPro clock drifting by up to +-100 ppm, sync phases
+at the start and end (rendered densely; the stretch between is skipped, the clip has a
+timestamp gap there). Per session, the error is the largest |aligned - true| session time
+over every GoPro frame of the session; reported as median and worst over the seeds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import av
+import numpy as np
+
+from server.pipeline.sync import SyncError, run_sync
+from server.pipeline.sync_detect import detect_gopro
+from server.pipeline.synthetic import (
+    GoproClock,
+    SessionSpec,
+    generate_session,
+    gopro_frames,
+    write_gopro_chapters,
+)
+from server.pipeline.video import iter_gray_frames, probe_chapters
+from shared.sync_markers import MarkerSchedule, SyncScreen
+
+DURATIONS_S = (60, 120, 240, 300, 600, 900, 1200, 1500, 1800, 1800)
+
+
+def session_error_ms(root: Path, spec: SessionSpec) -> tuple[float, dict]:
+    session = generate_session(root, spec)
+    result = run_sync(session.session_dir)
+    t = np.arange(session.gopro_frames) / session.gopro_fps
+    err = (np.asarray(result.session_ns(t)) - session.true_session_ns(t)) / 1e6
+    info = {
+        "matches": result.n_matches,
+        "drift_true": spec.drift_ppm,
+        "drift_est": result.drift_ppm,
+        "sd_ms": result.uncertainty_ms,
+        "width_ms": result.feasible_width_ms,
+    }
+    return float(np.abs(err).max()), info
+
+
+def accuracy(phase_s: float, seeds: int, end_phase: bool = True, label: str = "") -> list[float]:
+    rng = np.random.default_rng(2026)
+    errors = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for k in range(seeds):
+            spec = SessionSpec(
+                seed=100 + k,
+                duration_s=float(DURATIONS_S[k % len(DURATIONS_S)]),
+                phase_s=phase_s,
+                end_phase=end_phase,
+                drift_ppm=float(rng.uniform(-100, 100)),
+                gopro_size=(640, 480),
+                pi_size=(640, 480),
+                tactile=False,
+                dense_only_in_phases=True,
+            )
+            try:
+                e, info = session_error_ms(Path(tmp) / str(k), spec)
+            except SyncError as exc:
+                print(f"  seed {spec.seed}: refused: {exc}")
+                errors.append(float("inf"))
+                continue
+            errors.append(e)
+            print(
+                f"  {label}seed {spec.seed} {spec.duration_s / 60:4.0f} min drift "
+                f"{info['drift_true']:+6.1f} ppm (est {info['drift_est']:+6.1f}): "
+                f"{info['matches']} matches, max error {e:.3f} ms "
+                f"(reported sd {info['sd_ms']:.2f} ms, feasible width {info['width_ms']:.1f} ms)",
+                flush=True,
+            )
+    return errors
+
+
+def make_clip(path: Path, seconds: float) -> Path:
+    """A 2704x2028 59.94 fps H.264 clip of the sync screen (the GoPro's 2.7K 4:3 mode)."""
+    size, fps = (2704, 2028), 59.94
+    screen = SyncScreen(((0, MarkerSchedule.generate(seconds + 1, 3)),))
+    clock = GoproClock(0, 0.0)
+    n = int(seconds * fps)
+    frames = gopro_frames(screen, clock, n, size=size, fps=fps, exposure_s=1 / 240, seed=3)
+    (clip,) = write_gopro_chapters(frames, path, size, fps, 1 / 240)
+    return clip
+
+
+def decode_only_fps(clip: Path) -> float:
+    chapters = probe_chapters([clip])
+    t0 = time.perf_counter()
+    n = 0
+    for frame in iter_gray_frames(chapters):
+        n += int(frame.gray[0, 0] >= 0)
+    return n / (time.perf_counter() - t0)
+
+
+def detect_fps(clip: Path) -> tuple[float, float]:
+    chapters = probe_chapters([clip])
+    t0 = time.perf_counter()
+    ids = detect_gopro(chapters)
+    return len(ids.ids) / (time.perf_counter() - t0), ids.detected / len(ids.ids)
+
+
+def throughput(seconds: float) -> None:
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        clip = make_clip(Path(tmp), seconds)
+        print(f"  rendered {seconds:.0f} s 2704x2028 clip in {time.perf_counter() - t0:.0f} s")
+        with av.open(str(clip)) as c:
+            s = c.streams.video[0]
+            print(f"  {s.codec_context.name} {s.width}x{s.height} {float(s.average_rate):.2f} fps")
+        decode = [decode_only_fps(clip)]
+        detect = [detect_fps(clip)]
+        decode.append(decode_only_fps(clip))  # interleaved runs: the machine is shared
+        detect.append(detect_fps(clip))
+        d, (f, rate) = max(decode), max(detect, key=lambda x: x[0])
+        print(f"  PyAV decode alone (the limit): {d:.1f} frames/s (runs {decode[0]:.1f}, "
+              f"{decode[1]:.1f})")  # fmt: skip
+        print(f"  decode + marker detection:     {f:.1f} frames/s (runs {detect[0][0]:.1f}, "
+              f"{detect[1][0]:.1f}); markers found in {rate:.0%} of frames")  # fmt: skip
+        print(f"  ratio: {f / d:.2f} of decode speed (goal >= 0.7)")
+
+
+def summarize(name: str, errors: list[float]) -> None:
+    finite = [e for e in errors if np.isfinite(e)]
+    refused = len(errors) - len(finite)
+    print(
+        f"{name}: {len(errors)} sessions, median {statistics.median(errors):.3f} ms, "
+        f"worst {max(errors):.3f} ms" + (f", {refused} refused" if refused else "")
+    )
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(prog="bench_sync")
+    ap.add_argument("--quick", action="store_true", help="shorter phases and clip (~2 min)")
+    ap.add_argument("--skip-throughput", action="store_true")
+    ap.add_argument("--skip-accuracy", action="store_true")
+    args = ap.parse_args(argv if argv is not None else [])
+    t0 = time.perf_counter()
+    if not args.skip_accuracy:
+        phase = 10.0 if args.quick else 15.0
+        print(f"accuracy, start + end sync phases of {phase:.0f} s:")
+        summarize(f"start+end phases {phase:.0f} s", accuracy(phase, 10))
+        if not args.quick:
+            print("accuracy, start + end sync phases of 6 s:")
+            summarize("start+end phases 6 s", accuracy(6.0, 10))
+            print("accuracy, start phase only (15 s; drift unknown, so it grows with length):")
+            summarize("start phase only", accuracy(15.0, 4, end_phase=False, label="1ph "))
+    if not args.skip_throughput:
+        print("throughput:")
+        throughput(4.0 if args.quick else 10.0)
+    print(f"bench_sync took {time.perf_counter() - t0:.0f} s")
+
+
+if __name__ == "__main__":
+    import sys
+
+    main(sys.argv[1:])
