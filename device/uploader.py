@@ -30,7 +30,7 @@ from shared.manifest import MANIFEST_NAME, SessionManifest, read_manifest, write
 log = logging.getLogger(__name__)
 
 STATE_NAME = ".uploader-state.json"
-DEFAULT_CHUNK = 8 << 20
+DEFAULT_CHUNK = 32 << 20  # bytes per PATCH: the server fsyncs each before acknowledging
 Progress = Callable[[str, int, int], None]  # (file, bytes sent, file size)
 
 

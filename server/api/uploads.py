@@ -293,12 +293,13 @@ class _Sink:
         self.sha = sha
         self.chunk_hash = CHECKSUMS[checksum[0]]() if checksum else None
 
-    def write(self, data: bytes) -> None:
-        self.f.write(data)
-        self.sha.update(data)
-        if self.chunk_hash is not None:
-            self.chunk_hash.update(data)
-        self.pos += len(data)
+    def write(self, chunks: list[bytes]) -> None:
+        for data in chunks:
+            self.f.write(data)
+            self.sha.update(data)
+            if self.chunk_hash is not None:
+                self.chunk_hash.update(data)
+            self.pos += len(data)
 
     def commit(self) -> None:
         self.f.flush()
@@ -334,20 +335,32 @@ async def _receive(ctx: ServerContext, request: Request, upload: Upload, live: L
 
 
 async def _drain(request: Request, sink: _Sink, length: int) -> bool:
-    """Write the body through `sink`; False if the client went away before its end."""
-    buf = bytearray()
+    """Write the body through `sink`; False if the client went away before its end.
+
+    One block is written (in a worker thread) while the next one is being received.
+    """
+    chunks: list[bytes] = []
+    buffered, received = 0, sink.pos
+    writing: asyncio.Future | None = None
     complete = True
     try:
         async for chunk in request.stream():
-            if sink.pos + len(buf) + len(chunk) > length:
+            received += len(chunk)
+            if received > length:
                 raise TooLarge(f"the body runs past Upload-Length {length}")
-            buf += chunk
-            if len(buf) >= WRITE_BLOCK:
-                await anyio.to_thread.run_sync(sink.write, bytes(buf))
-                buf.clear()
+            chunks.append(chunk)
+            buffered += len(chunk)
+            if buffered >= WRITE_BLOCK:
+                if writing is not None:
+                    await writing
+                writing = asyncio.ensure_future(anyio.to_thread.run_sync(sink.write, chunks))
+                chunks, buffered = [], 0
     except ClientDisconnect:
         complete = False
-    await anyio.to_thread.run_sync(sink.write, bytes(buf))
+    finally:
+        if writing is not None:
+            await writing
+    await anyio.to_thread.run_sync(sink.write, chunks)
     return complete
 
 
