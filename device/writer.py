@@ -1,7 +1,8 @@
 """The single writer thread: owns the open `SegmentWriter`.
 
-It writes queued frames and episode marks, closes a chunk and fsyncs at least every
-`flush_interval_s` (so a crash loses at most about that much), starts a new segment
+It writes queued frames and episode marks, closes a chunk and has it fsynced at least
+every `flush_interval_s` (so a crash loses at most about that much; the fsync runs in a
+helper thread, so a slow SD card never stops the writer), starts a new segment
 past `segment_bytes` (each closed segment's SHA-256 is computed in the background and
 recorded in the manifest), and watches the free space.
 """
@@ -9,6 +10,7 @@ recorded in the manifest), and watches the free space.
 from __future__ import annotations
 
 import logging
+import os
 import threading
 import time
 from collections import deque
@@ -26,6 +28,44 @@ from shared.mcapio import SegmentWriter, file_sha256
 log = logging.getLogger("vitamin.writer")
 
 DiskFree = Callable[[Path], int]
+SYNC_RETRY_S = 0.02  # the previous fsync is still running: look again this soon
+
+
+class _Syncer:
+    """fsyncs the open segment in a helper thread; one fsync in flight at a time."""
+
+    def __init__(self, on_synced: Callable[[list[int]], None]) -> None:
+        self.on_synced = on_synced
+        self.error: BaseException | None = None
+        self._idle = threading.Event()
+        self._idle.set()
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix="fsync")
+
+    @property
+    def busy(self) -> bool:
+        return not self._idle.is_set()
+
+    def request(self, fd: int, times: list[int]) -> None:
+        self._idle.clear()
+        self._pool.submit(self._sync, fd, times)
+
+    def _sync(self, fd: int, times: list[int]) -> None:
+        try:
+            os.fsync(fd)
+            self.on_synced(times)
+        except OSError as exc:
+            self.error = exc
+        finally:
+            self._idle.set()
+
+    def wait(self) -> None:
+        """Block until no fsync is in flight (before the file is closed); re-raise its error."""
+        self._idle.wait()
+        if self.error is not None:
+            raise self.error
+
+    def shutdown(self) -> None:
+        self._pool.shutdown(wait=True)
 
 
 class WriterThread(threading.Thread):
@@ -61,6 +101,7 @@ class WriterThread(threading.Thread):
         self._segment: SegmentWriter | None = None
         self._unflushed: list[int] = []
         self._disk_full_reported = False
+        self._syncer = _Syncer(self._synced)
 
     def run(self) -> None:
         try:
@@ -71,6 +112,8 @@ class WriterThread(threading.Thread):
             log.error("writer failed: %s: %s", type(exc).__name__, exc)
             self._abandon_segment()
             self.on_failure(exc)
+        finally:
+            self._syncer.shutdown()
 
     def finish(self) -> None:
         """After the thread ended: wait for the segment hashes to land in the manifest."""
@@ -86,11 +129,10 @@ class WriterThread(threading.Thread):
             timeout = max(0.0, min(next_flush, next_disk) - time.monotonic())
             frames, events, finished = self.inbox.take(timeout)
             assert self._segment is not None
+            written_ns = self.clock.now_ns()  # publish_time: one reading per batch
             for stream, frame in frames:
                 counters = self.counters[stream]
-                self._segment.write_image(
-                    counters.topic, frame.jpeg, frame.t_ns, self.clock.now_ns()
-                )
+                self._segment.write_image(counters.topic, frame.jpeg, frame.t_ns, written_ns)
                 counters.frames += 1
                 self._unflushed.append(frame.t_ns)
             for mark in events:
@@ -99,9 +141,8 @@ class WriterThread(threading.Thread):
             if self._segment.tell() >= self.thresholds.segment_bytes:
                 self._rotate()
             now = time.monotonic()
-            if now >= next_flush or finished:
-                self._flush()
-                next_flush = now + interval
+            if now >= next_flush and not finished:
+                next_flush = now + (interval if self._flush() else SYNC_RETRY_S)
             if now >= next_disk:
                 self._check_disk()
                 next_disk = now + self.thresholds.disk_check_interval_s
@@ -109,14 +150,22 @@ class WriterThread(threading.Thread):
             if finished:
                 return
 
-    def _flush(self) -> None:
+    def _flush(self) -> bool:
+        """Close the chunk and start its fsync; False if the previous fsync is still running."""
         if not self._unflushed:
-            return
+            return True
+        if self._syncer.busy:
+            return False
+        self._syncer.wait()  # raises an error of the previous fsync
         assert self._segment is not None
-        self._segment.flush()
+        self._segment.close_chunk()
+        times, self._unflushed = self._unflushed, []
+        self._syncer.request(self._segment.fileno(), times)
+        return True
+
+    def _synced(self, times: list[int]) -> None:
         done = self.clock.now_ns()
-        self.latencies_ns.extend(done - t for t in self._unflushed)
-        self._unflushed.clear()
+        self.latencies_ns.extend(done - t for t in times)
 
     def _rotate(self) -> None:
         self._close_segment()
@@ -128,6 +177,7 @@ class WriterThread(threading.Thread):
         segment, self._segment = self._segment, None
         if segment is None:
             return
+        self._syncer.wait()
         segment.close()
         done = self.clock.now_ns()
         self.latencies_ns.extend(done - t for t in self._unflushed)
@@ -138,6 +188,7 @@ class WriterThread(threading.Thread):
         segment, self._segment = self._segment, None
         if segment is not None:
             try:
+                self._syncer.wait()
                 segment.close()
                 self._hashing.append(self._hasher.submit(self._record, segment.path))
             except Exception as exc:  # left for recovery to repair

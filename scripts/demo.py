@@ -42,13 +42,23 @@ def main() -> int:
         exposure = f"{s.exposure_us} us" if s.exposure_us else "auto"
         table.add_row(s.name, s.topic, str(s.frames), str(s.drops), f"{s.fps:g}", exposure)
     console.print(table)
-    episodes = Table("episode", "start (session clock)", "duration")
+    start_ns = int(m.started_at.timestamp() * 1e9)
+    episodes = Table("episode", "start", "stop", "duration", "start_ns (session clock)")
     for e in m.episodes:
-        duration = f"{(e.stop_ns - e.start_ns) / 1e9:.2f} s" if e.stop_ns else "open"
-        episodes.add_row(str(e.index), str(e.start_ns), duration)
+        stop = f"+{(e.stop_ns - start_ns) / 1e9:.2f} s" if e.stop_ns else "open"
+        duration = f"{(e.stop_ns - e.start_ns) / 1e9:.2f} s" if e.stop_ns else ""
+        episodes.add_row(
+            str(e.index), f"+{(e.start_ns - start_ns) / 1e9:.2f} s", stop, duration, str(e.start_ns)
+        )
     console.print(episodes)
     for i, (a, b) in enumerate(session.sync_windows_ns):
-        console.print(f"  sync phase {i}: {(b - a) / 1e9:.1f} s of markers from {a}")
+        changes = len(session.screen.changes_between(a, b))
+        console.print(
+            f"  sync phase {i}: markers from +{(a - start_ns) / 1e9:.1f} s "
+            f"to +{(b - start_ns) / 1e9:.1f} s ({changes} changes)"
+        )
+    gaps = ", ".join(f"{g.stream} {g.reason}" for g in m.gaps) or "none"
+    console.print(f"  gaps: {gaps}; session ended by: {m.end_reason}")
     first = session.session_dir / m.segments[0].file
     console.print(
         "\nOpen it in Foxglove: https://app.foxglove.dev → Open local file → "

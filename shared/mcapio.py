@@ -126,8 +126,15 @@ class SegmentWriter:
 
     def flush(self) -> None:
         """Close the open chunk and fsync: everything written so far survives a power cut."""
-        self._writer.flush()
+        self.close_chunk()
         os.fsync(self._file.fileno())
+
+    def close_chunk(self) -> None:
+        """Close the open chunk and hand it to the OS (no fsync: for fsync in another thread)."""
+        self._writer.flush()
+
+    def fileno(self) -> int:
+        return self._file.fileno()
 
     def close(self) -> None:
         """Write the summary and footer, fsync and close."""

@@ -13,6 +13,7 @@ A `Plug` simulates pulling the USB cable.
 
 from __future__ import annotations
 
+import functools
 import random
 import threading
 import time
@@ -85,6 +86,7 @@ class SyntheticSource(Source):
         self._rng = np.random.default_rng(self.options.seed)
         self._jitter = random.Random(self.options.seed)
         self._scene = _texture(width, height, self.options.seed)
+        self._scene.flags.writeable = False
         self._marker_frames: dict[int, np.ndarray] = {}
         self._encoded: list[bytes] = []
         self._t0 = 0
@@ -93,10 +95,7 @@ class SyntheticSource(Source):
         self._check_plug()
         self._closed.clear()
         if self.options.pattern == "preencoded" and not self._encoded:
-            quality = self.options.preencoded_quality
-            self._encoded = [
-                self._encode(self._moving(k), quality) for k in range(self.options.variants)
-            ]
+            self._encoded = _preencoded(self.width, self.height, self.options)
         self._t0 = time.clock_gettime_ns(time.CLOCK_MONOTONIC)
 
     def close(self) -> None:
@@ -174,6 +173,21 @@ class SyntheticSource(Source):
         return self._marker_frames[marker]
 
 
+_PREENCODED: dict[tuple, list[bytes]] = {}
+
+
+def _preencoded(width: int, height: int, options: SyntheticOptions) -> list[bytes]:
+    """The cycle of ready-made JPEGs, made once per size and options and shared."""
+    key = (width, height, options.seed, options.preencoded_quality, options.variants, options.noise)
+    if key not in _PREENCODED:
+        maker = SyntheticSource("preencoded", width, height, 30, SessionClock(0), options)
+        _PREENCODED[key] = [
+            maker._encode(maker._moving(k), options.preencoded_quality)
+            for k in range(options.variants)
+        ]
+    return _PREENCODED[key]
+
+
 def _exposure_pieces(screen: SyncScreen | None, a: int, b: int) -> list[tuple[int, int | None]]:
     """[(duration ns, marker shown)] covering the window [a, b)."""
     if screen is None:
@@ -185,6 +199,7 @@ def _exposure_pieces(screen: SyncScreen | None, a: int, b: int) -> list[tuple[in
     return [(t1 - t0, screen.marker_at(t0)) for t0, t1 in zip(edges, edges[1:], strict=False)]
 
 
+@functools.cache
 def _texture(width: int, height: int, seed: int) -> np.ndarray:
     """A colourful scene with edges and texture that compresses like a real image."""
     rng = np.random.default_rng(seed)
