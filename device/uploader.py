@@ -162,6 +162,7 @@ def upload_file(
     sha256: str,
     chunk_size: int = DEFAULT_CHUNK,
     checksum: bool = True,
+    progress: Progress | None = None,
 ) -> int:
     """Send one file with tus, resuming a stored upload URL; returns the bytes sent.
 
@@ -185,9 +186,12 @@ def upload_file(
         log.info("%s/%s: stored upload not resumable (%s); anew", session_id, path.name, reason)
         storage.remove_item(None)
         uploader = api.tus().uploader(**kwargs)
-    start = uploader.offset
+    start, size = uploader.offset, path.stat().st_size
     try:
-        uploader.upload()
+        while uploader.offset < size:  # one PATCH at a time, to report progress in between
+            uploader.upload(stop_at=min(uploader.offset + chunk_size, size))
+            if progress is not None:
+                progress(path.name, uploader.offset, size)
     except TusCommunicationError as exc:
         if exc.status_code in (404, 410, 422, 460):
             storage.remove_item(None)  # the server dropped this upload: next try starts afresh
@@ -201,6 +205,7 @@ def upload_session(
     session_dir: Path,
     chunk_size: int = DEFAULT_CHUNK,
     report: UploadReport | None = None,
+    progress: Progress | None = None,
 ) -> bool:
     """Send what is new of one session; True once its final manifest's files are confirmed."""
     report = report or UploadReport()
@@ -214,7 +219,10 @@ def upload_session(
             continue
         if not _confirmed(server_files.get(seg.file), seg.sha256):
             path = session_dir / seg.file
-            report.bytes_sent += upload_file(api, store, sid, path, seg.sha256, chunk_size)
+            sent = upload_file(
+                api, store, sid, path, seg.sha256, chunk_size=chunk_size, progress=progress
+            )
+            report.bytes_sent += sent
             report.files_uploaded.append(f"{sid}/{seg.file}")
             server_files = api.files(sid)
             if not _confirmed(server_files.get(seg.file), seg.sha256):
@@ -247,6 +255,7 @@ def upload_pending(
     chunk_size: int = DEFAULT_CHUNK,
     delete_confirmed: bool = False,
     free_space_floor: int = 0,
+    progress: Progress | None = None,
 ) -> UploadReport:
     """Upload everything not yet confirmed, once; apply retention; return what happened.
 
@@ -261,7 +270,7 @@ def upload_pending(
     for session_dir in session_dirs(data_dir):
         report.sessions_seen += 1
         try:
-            if upload_session(api, store, session_dir, chunk_size, report):
+            if upload_session(api, store, session_dir, chunk_size, report, progress):
                 complete.append(session_dir)
                 report.sessions_complete.append(session_dir.name)
         except (UploadError, requests.RequestException, TusCommunicationError) as exc:
@@ -337,8 +346,8 @@ def run_daemon(
 ) -> None:
     """Upload forever: every `poll_s`, or with exponential backoff while the server is away.
 
-    Tells systemd it is ready and pets the watchdog each round (sdnotify; a no-op outside
-    systemd). Stops on SIGTERM or when `stop` is set.
+    Tells systemd it is ready and pets the watchdog after every PATCH and every round
+    (sdnotify; a no-op outside systemd). Stops on SIGTERM or when `stop` is set.
     """
     import sdnotify
 
@@ -348,8 +357,12 @@ def run_daemon(
     notify = sdnotify.SystemdNotifier()
     notify.notify("READY=1")
     failures = 0
+
+    def alive(name: str, sent: int, size: int) -> None:
+        notify.notify(f"WATCHDOG=1\nSTATUS=uploading {name}: {sent}/{size} bytes")
+
     while not stop.is_set():
-        report = upload_pending(data_dir, server_url, token, **options)
+        report = upload_pending(data_dir, server_url, token, progress=alive, **options)
         notify.notify(f"WATCHDOG=1\nSTATUS=backlog {backlog(data_dir).files} files")
         failures = failures + 1 if report.errors else 0
         delay = poll_s if not failures else min(max_backoff_s, poll_s * 2**failures)

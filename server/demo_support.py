@@ -206,3 +206,47 @@ def live_server(tmp: Path, env: dict[str, str] | None = None) -> LiveServer:
     )
     proc = start_server(root, env=env, log_path=tmp / "server.log")
     return LiveServer(proc, *tokens)
+
+
+@dataclass
+class UploadDemo:
+    """What `upload_demo` leaves running and what it sent."""
+
+    server: ServerProcess
+    user_token: str
+    session_urls: list[str]
+    report: object  # device.uploader.UploadReport
+
+
+def upload_demo(
+    pi_data_dir: Path, server_root: Path, timeout_s: float = 300.0, log_path: Path | None = None
+) -> UploadDemo:
+    """Start a server on a free loopback port, mint a user token and the device's token, upload
+    every session in `pi_data_dir` with the device uploader and wait until each is verified.
+
+    The caller stops the server (`demo.server.stop()`).
+    """
+    from device.uploader import session_dirs, upload_pending
+    from shared.manifest import read_manifest
+
+    manifests = [read_manifest(d) for d in session_dirs(pi_data_dir)]
+    devices = {m.device_id for m in manifests}
+    if len(devices) != 1:
+        raise ValueError(f"expected sessions of one device in {pi_data_dir}, found {devices}")
+    user = mint_token(server_root, "user", "demo")
+    device = mint_token(server_root, "device", devices.pop())
+    srv = start_server(server_root, log_path=log_path)
+    report = upload_pending(pi_data_dir, srv.url, device)
+    if report.errors:
+        srv.stop()
+        raise RuntimeError(f"upload failed: {report.errors[0]}")
+    deadline = time.monotonic() + timeout_s
+    headers = {"Authorization": f"Bearer {user}"}
+    for m in manifests:
+        while time.monotonic() < deadline:
+            status = httpx.get(f"{srv.url}/api/v1/sessions/{m.session_id}", headers=headers).json()
+            if status["status"] in ("verified", "invalid"):
+                break
+            time.sleep(0.3)
+    urls = [f"{srv.url}/sessions/{m.session_id}" for m in manifests]
+    return UploadDemo(server=srv, user_token=user, session_urls=urls, report=report)
