@@ -154,7 +154,7 @@ def _nominal(work: Path, seconds: float) -> dict:
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--quick", action="store_true", help="nominal load for 10 s, not 60 s")
-    parser.add_argument("--repeat", type=int, default=3, help="paired write-path runs")
+    parser.add_argument("--repeat", type=int, default=5, help="paired write-path runs")
     parser.add_argument("--frames", type=int, default=9000, help="frames in the write-path test")
     args = parser.parse_args(argv if argv is not None else [])
     OUT.mkdir(exist_ok=True)

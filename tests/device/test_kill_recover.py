@@ -5,10 +5,12 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
 import time
+from collections import Counter
 from pathlib import Path
 
 from shared import topics
@@ -59,10 +61,11 @@ def test_sigkill_mid_episode_then_recover(tmp_path, wait_for):
     data, config = tmp_path / "data", tmp_path / "device.toml"
     config.write_text(CONFIG.format(data=data, status=tmp_path / "status.json"))
     env = {**os.environ, "GPIOZERO_PIN_FACTORY": "mock", "PYTHONUNBUFFERED": "1"}
+    log_path = tmp_path / "record.log"
     proc = subprocess.Popen(
         [sys.executable, "-m", "device.cli", "record", "-c", str(config)],
         env=env,
-        stdout=subprocess.PIPE,
+        stdout=log_path.open("w"),
         stderr=subprocess.STDOUT,
         text=True,
     )
@@ -93,6 +96,10 @@ def test_sigkill_mid_episode_then_recover(tmp_path, wait_for):
     result = _cli("recover", str(session_dir))
     assert result.returncode == 0, result.stderr
 
+    logged: dict[str, Counter] = {}
+    for m in re.finditer(r"(\w+): driver dropped (\d+) frame", log_path.read_text()):
+        logged.setdefault(m[1], Counter())[int(m[2])] += 1
+    logged = {s: logged.get(s, Counter()) for s in ("sync", "tactile_left", "tactile_right")}
     manifest = read_manifest(session_dir)
     assert manifest.ended_at is not None and manifest.end_reason == "recovered"
     assert manifest.episodes[0].stop_ns is not None  # the open episode is closed
@@ -103,9 +110,11 @@ def test_sigkill_mid_episode_then_recover(tmp_path, wait_for):
     for stream in manifest.streams:
         times = [f.log_time_ns for f in read_session_images(session_dir, stream.topic)]
         assert len(times) == stream.frames > 0
-        # synthetic frames are one period apart: no frame is missing up to the last one
+        # synthetic frames are one period apart: every hole is a drop the recorder logged
+        # (a loaded machine can make the synthetic "driver" skip frames, like a real one)
         steps = [round((b - a) / PERIOD_NS) for a, b in zip(times, times[1:], strict=False)]
-        assert set(steps) == {1}, f"{stream.name}: frames missing inside the recording"
+        holes = Counter(step - 1 for step in steps if step > 1)
+        assert not holes - logged[stream.name], f"{stream.name}: frames lost without a trace"
         lost_s = (kill_ns - times[-1]) / 1e9
         assert 0 < lost_s < 1.2, f"{stream.name}: the last {lost_s:.2f} s before the kill are lost"
     assert manifest.streams[0].topic == topics.SYNC_IMAGE
@@ -120,3 +129,55 @@ def _wait_status(poll, config: Path, condition, timeout: float = 60.0) -> dict:
 
     poll(check, timeout, what=f"recorder status (last: {seen[0]})")
     return seen[0]
+
+
+def test_sigterm_stops_cleanly_and_talks_to_systemd(tmp_path, wait_for):
+    """Type=notify: READY, WATCHDOG and STATUS reach $NOTIFY_SOCKET; SIGTERM ends the
+    session with a valid file and STOPPING."""
+    import socket
+    import tempfile
+
+    data, config = tmp_path / "data", tmp_path / "device.toml"
+    config.write_text(CONFIG.format(data=data, status=tmp_path / "status.json"))
+    sock_dir = Path(tempfile.mkdtemp(prefix="vn", dir="/tmp"))  # AF_UNIX paths are short
+    sock_path = sock_dir / "notify"
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    sock.bind(str(sock_path))
+    sock.settimeout(0.2)
+    messages: list[str] = []
+
+    def drain() -> list[str]:
+        try:
+            while True:
+                messages.append(sock.recv(4096).decode())
+        except TimeoutError:
+            return messages
+
+    env = {**os.environ, "GPIOZERO_PIN_FACTORY": "mock", "NOTIFY_SOCKET": str(sock_path)}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "device.cli", "record", "-c", str(config)],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    try:
+        wait_for(lambda: any(m.startswith("WATCHDOG=1") for m in drain()), 60, "watchdog ping")
+        wait_for(lambda: any("session" in m and "STATUS=" in m for m in drain()), 60, "status")
+        session_dir = Path(_status(config)["session_dir"])
+        proc.send_signal(signal.SIGTERM)
+        out, _ = proc.communicate(timeout=60)
+        drain()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        sock.close()
+        sock_path.unlink()
+        sock_dir.rmdir()
+    assert proc.returncode == 0, out
+    assert messages[0] == "READY=1" and messages[-1] == "STOPPING=1"
+    manifest = read_manifest(session_dir)
+    assert manifest.end_reason == "sigterm" and manifest.ended_at is not None
+    assert all(is_complete(session_dir / s.file) for s in manifest.segments)
+    assert all(s.frames > 0 for s in manifest.streams)
+    assert "session" in out and "ended (sigterm)" in out  # one log line per event

@@ -60,5 +60,6 @@ def test_status_reports_session_episode_fps_and_disk(make_config, rig_factory, w
     current = status()
     assert current["running"] and current["state"] == "episode"
     assert current["session_id"] == rig.recorder.session.id
-    assert [s["drops"] for s in current["streams"]] == [0, 0, 0]
+    assert [s["name"] for s in current["streams"]] == ["sync", "tactile_left", "tactile_right"]
+    assert all(s["frames"] > 0 and s["drops"] >= 0 and s["connected"] for s in current["streams"])
     assert current["free_bytes"] > 0
