@@ -63,7 +63,11 @@ def run_daemon(config: DeviceConfig) -> int:
     signal.signal(signal.SIGINT, on_stop)
     signal.signal(signal.SIGUSR1, lambda *_: recorder.press_short())
     signal.signal(signal.SIGUSR2, lambda *_: recorder.press_long())
-    recorder.start()
+    try:
+        recorder.start()
+    except OSError as exc:
+        log.error("cannot use the data folder %s: %s", config.data_dir, exc)
+        return 1
     notifier.notify("READY=1")
     log.info("recorder ready (data in %s)", config.data_dir)
     try:

@@ -19,6 +19,7 @@ from shared.clock import SessionClock
 GONE_ERRNOS = {errno.ENODEV, errno.ENXIO, errno.EIO, errno.ENOENT, errno.ESHUTDOWN, errno.EPIPE}
 MANUAL_EXPOSURE = 1  # V4L2_EXPOSURE_MANUAL
 UVC_EXPOSURE_UNIT_US = 100  # exposure_time_absolute counts 100 us
+STALL_S = 2.0  # no frame for this long: treat the camera as gone and reopen it
 
 
 def buffer_time_ns(secs: int, usecs: int) -> int:
@@ -38,6 +39,8 @@ class V4L2Source(Source):
         *,
         exposure_us: int | None = None,
         buffers: int = 4,
+        device_class: type | None = None,  # linuxpy's Device and VideoCapture unless given
+        capture_class: type | None = None,
     ) -> None:
         self.name = name
         self.device_path = device
@@ -46,6 +49,8 @@ class V4L2Source(Source):
         self.requested_exposure_us = exposure_us
         self.exposure_us: int | None = None
         self.buffers = buffers
+        self._device_class = device_class
+        self._capture_class = capture_class
         self._device = None
 
     def open(self) -> None:
@@ -54,7 +59,7 @@ class V4L2Source(Source):
         if not Path(self.device_path).exists():
             raise SourceGone(f"{self.name}: {self.device_path} is not present")
         try:
-            device = Device(str(Path(self.device_path).resolve()))
+            device = (self._device_class or Device)(str(Path(self.device_path).resolve()))
             device.open()
             device.set_format(BufferType.VIDEO_CAPTURE, self.width, self.height, "MJPG")
             fmt = device.get_format(BufferType.VIDEO_CAPTURE)
@@ -92,9 +97,15 @@ class V4L2Source(Source):
 
         if self._device is None:
             raise SourceError(f"{self.name}: frames() before open()")
+        stall_s = max(STALL_S, 10 / self.fps)
         try:
-            with VideoCapture(self._device, size=self.buffers) as capture:
-                for frame in capture:
+            capture_class = self._capture_class or VideoCapture
+            with capture_class(self._device, size=self.buffers) as capture:
+                reader = capture.buffer.frame_reader
+                while True:
+                    frame = reader.read(timeout=stall_s)
+                    if frame is None:  # a camera that hangs without an error
+                        raise SourceGone(f"{self.name}: no frame for {stall_s:.0f} s")
                     ts = frame.buff.timestamp
                     t_ns = self.clock.from_monotonic_ns(buffer_time_ns(ts.secs, ts.usecs))
                     yield Frame(bytes(frame.data), t_ns, frame.buff.sequence, self.exposure_us)
