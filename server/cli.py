@@ -118,9 +118,12 @@ def process(
         _fail(f"no session {session_id} under {session_dir.parent}")
     with _progress() as progress:
         task = progress.add_task("process", total=1.0)
-        summary = process_session(
-            session_dir, progress=lambda f, m: progress.update(task, completed=f, description=m)
-        )
+        try:
+            summary = process_session(
+                session_dir, progress=lambda f, m: progress.update(task, completed=f, description=m)
+            )
+        except (RuntimeError, ValueError, OSError) as exc:
+            _fail(f"processing {session_id} failed: {exc}")
     typer.echo(summary.model_dump_json(indent=2) if json_out else render_summary_text(summary))
 
 
@@ -140,7 +143,10 @@ def sync_video(
         from server.pipeline.sync_video import render_sync_video
     except ImportError as exc:
         _fail(f"sync video rendering is not available: {exc}")
-    render_sync_video(out, duration_s, seed, (dwell_min_ms, dwell_max_ms), (width, height), fps)
+    try:
+        render_sync_video(out, duration_s, seed, (dwell_min_ms, dwell_max_ms), (width, height), fps)
+    except (ValueError, OSError) as exc:
+        _fail(str(exc))
     typer.echo(str(out))
 
 

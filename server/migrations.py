@@ -1,7 +1,8 @@
 """Ordered schema migrations: a newer server upgrades an older data root's catalog.
 
-Each step is frozen DDL for the version it introduces (never `create_all` of today's
-models), recorded in `schema_version`. Steps run in one transaction each.
+Each step is frozen DDL for the version it introduces (tables as they were then, never
+today's models), portable across SQLAlchemy dialects, recorded in `schema_version`. Steps
+run in one transaction each.
 """
 
 from __future__ import annotations
@@ -9,42 +10,94 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable
 
-from sqlalchemy import Connection, text
+from sqlalchemy import (
+    BigInteger,
+    Column,
+    Connection,
+    Float,
+    ForeignKey,
+    Integer,
+    MetaData,
+    String,
+    Table,
+    Text,
+    UniqueConstraint,
+    text,
+)
 from sqlalchemy.engine import Engine
 
 log = logging.getLogger(__name__)
 
-_V1 = [
-    """CREATE TABLE tokens (
-        id VARCHAR(32) PRIMARY KEY, kind VARCHAR(16) NOT NULL, name VARCHAR(64) NOT NULL,
-        secret_sha256 VARCHAR(64) NOT NULL, created_at FLOAT NOT NULL, revoked_at FLOAT)""",
-    """CREATE TABLE sessions (
-        id VARCHAR(96) PRIMARY KEY, device_id VARCHAR(64) NOT NULL,
-        started_at VARCHAR(40) NOT NULL, ended_at VARCHAR(40), duration_s FLOAT,
-        episodes INTEGER NOT NULL, status VARCHAR(16) NOT NULL,
-        created_at FLOAT NOT NULL, updated_at FLOAT NOT NULL)""",
-    "CREATE INDEX ix_sessions_device_id ON sessions (device_id)",
-    """CREATE TABLE files (
-        id INTEGER PRIMARY KEY AUTOINCREMENT, session_id VARCHAR(96) NOT NULL
-        REFERENCES sessions (id), kind VARCHAR(16) NOT NULL, name VARCHAR(96) NOT NULL,
-        bytes BIGINT NOT NULL, expected_sha256 VARCHAR(64), sha256 VARCHAR(64),
-        state VARCHAR(16) NOT NULL, accepted_at FLOAT, UNIQUE (session_id, kind, name))""",
-    "CREATE INDEX ix_files_session_id ON files (session_id)",
-    """CREATE TABLE uploads (
-        id VARCHAR(32) PRIMARY KEY, session_id VARCHAR(96) NOT NULL, kind VARCHAR(16) NOT NULL,
-        name VARCHAR(96) NOT NULL, length BIGINT NOT NULL, "offset" BIGINT NOT NULL,
-        state VARCHAR(16) NOT NULL, error TEXT, token_id VARCHAR(32) NOT NULL,
-        created_at FLOAT NOT NULL, updated_at FLOAT NOT NULL)""",
-    "CREATE INDEX ix_uploads_session_id ON uploads (session_id)",
-    """CREATE TABLE jobs (
-        id INTEGER PRIMARY KEY AUTOINCREMENT, kind VARCHAR(32) NOT NULL,
-        session_id VARCHAR(96), state VARCHAR(16) NOT NULL, progress FLOAT NOT NULL,
-        message TEXT NOT NULL, attempts INTEGER NOT NULL, max_attempts INTEGER NOT NULL,
-        lease_until FLOAT, error TEXT, created_at FLOAT NOT NULL, started_at FLOAT,
-        finished_at FLOAT)""",
-    "CREATE INDEX ix_jobs_session_id ON jobs (session_id)",
-    "CREATE INDEX ix_jobs_state ON jobs (state)",
-]
+
+def _v1(conn: Connection) -> None:
+    """Tokens, sessions, files, uploads, jobs: the tables as version 1 had them."""
+    md = MetaData()
+    Table(
+        "tokens", md,
+        Column("id", String(32), primary_key=True),
+        Column("kind", String(16), nullable=False),
+        Column("name", String(64), nullable=False),
+        Column("secret_sha256", String(64), nullable=False),
+        Column("created_at", Float, nullable=False),
+        Column("revoked_at", Float),
+    )  # fmt: skip
+    Table(
+        "sessions", md,
+        Column("id", String(96), primary_key=True),
+        Column("device_id", String(64), nullable=False, index=True),
+        Column("started_at", String(40), nullable=False),
+        Column("ended_at", String(40)),
+        Column("duration_s", Float),
+        Column("episodes", Integer, nullable=False),
+        Column("status", String(16), nullable=False),
+        Column("created_at", Float, nullable=False),
+        Column("updated_at", Float, nullable=False),
+    )  # fmt: skip
+    Table(
+        "files", md,
+        Column("id", Integer, primary_key=True, autoincrement=True),
+        Column("session_id", String(96), ForeignKey("sessions.id"), nullable=False, index=True),
+        Column("kind", String(16), nullable=False),
+        Column("name", String(96), nullable=False),
+        Column("bytes", BigInteger, nullable=False),
+        Column("expected_sha256", String(64)),
+        Column("sha256", String(64)),
+        Column("state", String(16), nullable=False),
+        Column("accepted_at", Float),
+        UniqueConstraint("session_id", "kind", "name"),
+    )  # fmt: skip
+    Table(
+        "uploads", md,
+        Column("id", String(32), primary_key=True),
+        Column("session_id", String(96), nullable=False, index=True),
+        Column("kind", String(16), nullable=False),
+        Column("name", String(96), nullable=False),
+        Column("length", BigInteger, nullable=False),
+        Column("offset", BigInteger, nullable=False),
+        Column("state", String(16), nullable=False),
+        Column("error", Text),
+        Column("token_id", String(32), nullable=False),
+        Column("created_at", Float, nullable=False),
+        Column("updated_at", Float, nullable=False),
+    )  # fmt: skip
+    Table(
+        "jobs", md,
+        Column("id", Integer, primary_key=True, autoincrement=True),
+        Column("kind", String(32), nullable=False),
+        Column("session_id", String(96), index=True),
+        Column("state", String(16), nullable=False, index=True),
+        Column("progress", Float, nullable=False),
+        Column("message", Text, nullable=False),
+        Column("attempts", Integer, nullable=False),
+        Column("max_attempts", Integer, nullable=False),
+        Column("lease_until", Float),
+        Column("error", Text),
+        Column("created_at", Float, nullable=False),
+        Column("started_at", Float),
+        Column("finished_at", Float),
+    )  # fmt: skip
+    md.create_all(conn)
+
 
 # v2: GoPro metadata (model, firmware, timecode, ...) read with PyAV, kept per file.
 _V2 = ["ALTER TABLE files ADD COLUMN meta_json TEXT"]
@@ -59,7 +112,7 @@ def _ddl(statements: list[str]) -> Callable[[Connection], None]:
 
 
 MIGRATIONS: list[tuple[int, str, Callable[[Connection], None]]] = [
-    (1, "tokens, sessions, files, uploads, jobs", _ddl(_V1)),
+    (1, "tokens, sessions, files, uploads, jobs", _v1),
     (2, "GoPro metadata per file", _ddl(_V2)),
 ]
 LATEST = MIGRATIONS[-1][0]

@@ -15,12 +15,12 @@ from collections.abc import Callable
 from datetime import datetime
 from pathlib import Path
 
-from pydantic import BaseModel
+from pydantic import BaseModel, Field
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from server import gopro
-from server.catalog import Catalog, FileRow, Job, SessionRow, now
+from server.catalog import Catalog, FileRow, Job, SessionRow, Upload, now
 from server.errors import ChecksumMismatch, Conflict, Forbidden, NotFound, Unprocessable
 from server.jobs import enqueue
 from server.security import Principal
@@ -42,6 +42,7 @@ class FileView(BaseModel):
     state: str
     accepted_at: float | None = None
     meta: dict | None = None
+    received: int | None = Field(None, description="bytes received so far, while uploading")
 
 
 class JobView(BaseModel):
@@ -94,7 +95,7 @@ def summary(row: SessionRow) -> SessionSummary:
     )
 
 
-def file_view(f: FileRow) -> FileView:
+def file_view(f: FileRow, received: int | None = None) -> FileView:
     return FileView(
         kind=f.kind,
         name=f.name,
@@ -103,6 +104,7 @@ def file_view(f: FileRow) -> FileView:
         state=f.state,
         accepted_at=f.accepted_at,
         meta=json.loads(f.meta_json) if f.meta_json else None,
+        received=received if f.state != "accepted" else None,
     )
 
 
@@ -125,9 +127,15 @@ def session_view(s: Session, row: SessionRow) -> SessionView:
         select(FileRow).where(FileRow.session_id == row.id).order_by(FileRow.kind, FileRow.name)
     ).all()
     jobs = s.scalars(select(Job).where(Job.session_id == row.id).order_by(Job.id)).all()
+    open_uploads = s.scalars(
+        select(Upload)
+        .where(Upload.session_id == row.id, Upload.state == "open")
+        .order_by(Upload.updated_at)
+    ).all()
+    received = {u.name: u.offset for u in open_uploads}  # the latest upload of each name
     return SessionView(
         **summary(row).model_dump(),
-        files=[file_view(f) for f in files],
+        files=[file_view(f, received.get(f.name)) for f in files],
         jobs=[job_view(j) for j in jobs],
     )
 

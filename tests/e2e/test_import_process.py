@@ -42,6 +42,11 @@ def test_import_queues_verification_then_processing(tmp_path):
         sync = json.loads((root / "sessions" / sid / "derived" / "sync.json").read_text())
         html = httpx.get(f"{srv.url}/sessions/{sid}", cookies={"vitamin_token": user}).text
         assert "Clock alignment" in html and f"<dd>{sync['n_matches']}</dd>" in html
+
+        cmd = [sys.executable, "-m", "server.cli", "process", sid, "--json", "--data", str(root)]
+        again = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+        assert again.returncode == 0, again.stderr
+        assert json.loads(again.stdout)["session_id"] == sid
     finally:
         srv.stop()
 

@@ -44,9 +44,10 @@ def test_sign_in_sets_an_httponly_cookie(server):
         assert c.get("/api/v1/whoami").json() == {"kind": "user", "name": "alice"}
 
 
-def _cli(*args, data):
+def _cli(*args, data=None):
+    extra = ["--data", str(data)] if data is not None else []
     return subprocess.run(
-        [sys.executable, "-m", "server.cli", *args, "--data", str(data)],
+        [sys.executable, "-m", "server.cli", *args, *extra],
         capture_output=True, text=True, timeout=300,
     )  # fmt: skip
 
@@ -83,3 +84,16 @@ def test_cli_token_and_import(tmp_path, shared_data):
     assert r.returncode == 1 and "SHA-256" in r.stderr
     r = _cli("import", str(tmp_path / "nowhere"), data=data)
     assert r.returncode == 1 and "session.json" in r.stderr
+
+
+def test_cli_sync_video(tmp_path):
+    import av
+
+    out = tmp_path / "sync.mp4"
+    r = _cli("sync-video", str(out), "--duration-s", "1", "--width", "128", "--height", "96",
+             "--fps", "30")  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    with av.open(str(out)) as c:
+        assert sum(1 for _ in c.decode(video=0)) == 30
+    r = _cli("sync-video", str(out), "--width", "33")
+    assert r.returncode == 1 and "size" in r.stderr

@@ -53,3 +53,36 @@ def test_unsigned_pages_redirect_and_unknown_session_is_a_clear_404(server):
         c.cookies.set("vitamin_token", server.user_token)
         r = c.get("/sessions/pi-test-nope")
         assert r.status_code == 404 and "no session" in r.text
+
+
+def test_upload_state_of_a_file_in_progress(server, tmp_path, tus):
+    pi = tmp_path / "pi"
+    session_dir = make_session(pi, segments=1, frames=10, seed=72)
+    sid = session_dir.name
+    data = (session_dir / "segment_0000.mcap").read_bytes()
+    with server.client(server.device_token) as c:
+        manifest = (session_dir / "session.json").read_bytes()
+        r = c.put(f"/api/v1/sessions/{sid}/manifest", content=manifest,
+                  headers={"Content-Type": "application/json"})  # fmt: skip
+        assert r.status_code == 200
+        location = tus.create(c, sid, "segment_0000.mcap", len(data)).headers["Location"]
+        assert tus.patch(c, location, 0, data[: len(data) // 2]).status_code == 204
+        (f,) = c.get(f"/api/v1/sessions/{sid}/files").json()
+        assert (f["state"], f["received"]) == ("pending", len(data) // 2)
+        with server.client() as browser:
+            browser.cookies.set("vitamin_token", server.user_token)
+            assert "50.0 % received" in browser.get(f"/sessions/{sid}").text
+        assert tus.patch(c, location, len(data) // 2, data[len(data) // 2 :]).status_code == 204
+        (f,) = c.get(f"/api/v1/sessions/{sid}/files").json()
+        assert (f["state"], f["received"]) == ("accepted", None)
+
+        # the stock tuspy client sending the accepted file again: a no-op, no duplicate
+        from tusclient.client import TusClient
+
+        client = TusClient(f"{server.url}/api/v1/uploads",
+                           headers={"Authorization": f"Bearer {server.device_token}"})  # fmt: skip
+        meta = {"session_id": sid, "filename": "segment_0000.mcap"}
+        client.uploader(str(session_dir / "segment_0000.mcap"), metadata=meta).upload()
+        assert len(c.get(f"/api/v1/sessions/{sid}/files").json()) == 1
+    raw = server.data_root / "sessions" / sid / "raw"
+    assert (raw / "segment_0000.mcap").read_bytes() == data
