@@ -22,14 +22,21 @@ from pydantic import BaseModel, TypeAdapter, ValidationError
 from server.pipeline import gripper, stamps
 from server.pipeline.episodes import EPISODES_JSON, EpisodeRecord, run_episodes
 from server.pipeline.imu import IMU_JSON, IMU_NPZ, ImuError, ImuSummary, run_imu
-from server.pipeline.sync import SYNC_JSON, SyncError, SyncResult, read_sync, run_sync
+from server.pipeline.sync import (
+    PLAUSIBLE_DRIFT_PPM,
+    SYNC_JSON,
+    SyncError,
+    SyncResult,
+    read_sync,
+    run_sync,
+)
 from server.pipeline.video import VideoError, frame_times, probe_chapters, session_gopro_files
 from shared.manifest import read_manifest
 from shared.mcapio import session_segments
 
 Progress = Callable[[float, str], None]
 # Bump a stage's version when its code changes what it writes.
-VERSIONS = {"sync": 1, "imu": 1, "episodes": 1, "gripper": 1}
+VERSIONS = {"sync": 2, "imu": 1, "episodes": 1, "gripper": 1}
 
 
 class ProcessingError(RuntimeError):
@@ -52,6 +59,8 @@ class SyncBrief(BaseModel):
     residual_rms_ms: float
     residual_max_ms: float
     feasible_width_ms: float
+    uncertainty_ms: float
+    drift_unknown_error_ms: float | None
     windows: int
 
 
@@ -235,7 +244,12 @@ def _summary(session_dir: Path, session_id: str, run: _Runner, sync: SyncResult)
 def render_summary_text(summary: ProcessSummary) -> str:
     """A few human-readable lines: stages, sync fit, episodes, gripper width detection."""
     s = summary.sync
-    drift = f"{s.drift_ppm:+.1f} ppm" if s.drift_known else "unknown (one sync phase)"
+    drift = (
+        f"{s.drift_ppm:+.1f} ppm"
+        if s.drift_known
+        else f"unknown (one sync phase: up to {s.drift_unknown_error_ms:.0f} ms more error at "
+        f"{PLAUSIBLE_DRIFT_PPM:.0f} ppm)"
+    )
     lines = [
         f"session {summary.session_id}",
         "stages: "
@@ -243,7 +257,8 @@ def render_summary_text(summary: ProcessSummary) -> str:
             f"{r.name} {r.status}" + (f" ({r.detail})" if r.detail else "") for r in summary.stages
         ),
         f"sync: {s.n_matches} matched marker changes in {s.windows} phase(s), drift {drift}, "
-        f"feasible width {s.feasible_width_ms:.2f} ms, bracket residuals rms "
+        f"uncertainty {s.uncertainty_ms:.2f} ms (sd), feasible width "
+        f"{s.feasible_width_ms:.1f} ms, bracket residuals rms "
         f"{s.residual_rms_ms:.1f} ms (max {s.residual_max_ms:.1f})",
         f"episodes: {sum(e.valid for e in summary.episodes)} of {len(summary.episodes)} valid",
     ]

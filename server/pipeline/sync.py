@@ -27,6 +27,7 @@ MIN_DRIFT_SPAN_S = 20.0  # phases closer than this do not pin the drift
 PHASE_GAP_S = 5.0  # matched changes further apart than this belong to different phases
 JITTER_TOL_S = 0.001  # timestamp jitter allowed beyond each bracket
 MAX_REJECTED_FRACTION = 0.1
+PLAUSIBLE_DRIFT_PPM = 100.0  # GoPro clocks: users report ~40 ppm
 BAD_INTERVAL_S = 0.002  # a frame interval this far from a whole number of periods is bad
 MAX_BAD_INTERVALS = 0.2
 MAX_UNCERTAINTY_MS = 8.0  # posterior sd of the aligned time beyond which the fit is refused
@@ -77,10 +78,16 @@ class SyncResult(BaseModel):
     uncertainty_ms: float = Field(
         description="posterior standard deviation of the aligned time, largest over the video"
     )
+    drift_unknown_error_ms: float | None = Field(
+        default=None,
+        description="with one sync phase: the error an undetected drift of PLAUSIBLE_DRIFT_PPM "
+        "adds at the GoPro frame furthest from the phase (None when the drift is estimated)",
+    )
     margin_ms: float = Field(
         description="largest possible smallest margin inside every bracket (< 0: jitter)"
     )
     windows: list[SyncWindow]
+    warnings: list[str] = Field(default_factory=list)
     residuals: list[SyncResidual]
     sync_camera: CameraSummary
     gopro: CameraSummary
@@ -191,6 +198,8 @@ def align(
         estimate_scale,
         feasible_width_ms=width * 1e3,
         uncertainty_ms=sd_ms,
+        warnings=refresh_lock_warnings(pi_frames),
+        drift_unknown_error_ms=None if estimate_scale else _drift_unknown_ms(matches, t_end),
         sync_camera=_summary(pi_frames, pi, pi_exposure),
         gopro=_summary(gp_frames, gp, gp_exposure),
     )
@@ -217,6 +226,33 @@ def distrust_bad_timestamps(frames: FrameIds) -> FrameIds:
     bad = np.zeros(len(frames.ids), bool)
     bad[1:-1] = r[:-1] & r[1:]
     return FrameIds(frames.times, np.where(bad, NO_ID, frames.ids).astype(np.int32))
+
+
+def refresh_lock_warnings(frames: FrameIds) -> list[str]:
+    """A warning when the sync camera's frame period is a multiple of a display refresh.
+
+    The page changes markers at the display's refresh; at 30 fps against 60 Hz every change
+    falls at the same phase of the camera's frames, so the camera's brackets do not dither
+    and a bias of up to a quarter of its frame period can remain that no fit can see.
+    """
+    period = float(np.median(np.diff(frames.times))) * 1e-9 if len(frames.times) > 2 else 0.0
+    out = []
+    for hz in (60.0, 59.94, 120.0, 50.0):
+        k = period * hz
+        if period and round(k) >= 1 and abs(k - round(k)) < 0.02:
+            out.append(
+                f"the sync camera's frame period ({period * 1e3:.2f} ms) is {round(k)} refreshes "
+                f"of a {hz:g} Hz display: changes drawn on refresh do not dither against its "
+                "frames, which can bias the alignment by several ms; run it at a rate that "
+                "does not divide the refresh (e.g. 27 fps)"
+            )
+            break
+    return out
+
+
+def _drift_unknown_ms(m: Matches, t_end: float) -> float:
+    centre = float(np.mean(m.b_mid))
+    return PLAUSIBLE_DRIFT_PPM * 1e-6 * max(centre, t_end - centre) * 1e3
 
 
 def _require_phase(pi_frames: FrameIds, gp_frames: FrameIds, pi: Changes, gp: Changes) -> None:

@@ -14,6 +14,7 @@ its timestamps and the MCAP only sync-camera frames), so 30-minute sessions stay
 
 from __future__ import annotations
 
+import math
 import random
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -258,6 +259,7 @@ class SessionSpec:
     tactile: bool = True
     dense_only_in_phases: bool = False
     dwell_ms: tuple[float, float] = (80.0, 160.0)
+    display_hz: float | None = None  # changes drawn at this refresh rate (None: exactly on time)
     episodes: tuple[tuple[float, float], ...] = ()  # (start, stop) seconds after start
 
 
@@ -274,6 +276,31 @@ class SyntheticSession:
 
     def true_session_ns(self, gopro_s: np.ndarray) -> np.ndarray:
         return self.clock.offset_ns + self.clock.scale * np.asarray(gopro_s) * 1e9
+
+
+@dataclass(frozen=True)
+class RefreshedScreen:
+    """A `SyncScreen` as a display shows it: each change drawn at the next refresh."""
+
+    screen: SyncScreen
+    refresh_hz: float
+    phase_ns: int = 0
+
+    @property
+    def period_ns(self) -> float:
+        return 1e9 / self.refresh_hz
+
+    def _refresh(self, t_ns: int, up: bool) -> int:
+        k = (t_ns - self.phase_ns) / self.period_ns
+        return self.phase_ns + round((math.ceil(k) if up else math.floor(k)) * self.period_ns)
+
+    def marker_at(self, t_ns: int) -> int | None:
+        return self.screen.marker_at(self._refresh(t_ns, up=False))
+
+    def changes_between(self, t0_ns: int, t1_ns: int) -> list[tuple[int, int]]:
+        early = self.screen.changes_between(t0_ns - round(self.period_ns) - 1, t1_ns)
+        shown = [(self._refresh(t, up=True), m) for t, m in early]
+        return [(t, m) for t, m in shown if t0_ns <= t < t1_ns]
 
 
 def _screen(spec: SessionSpec, start_ns: int) -> SyncScreen:
@@ -361,11 +388,15 @@ def generate_session(root: Path, spec: SessionSpec) -> SyntheticSession:
     spans = _phase_spans(screen) if spec.dense_only_in_phases else None
     episodes = [(start_ns + round(a * 1e9), start_ns + round(b * 1e9)) for a, b in spec.episodes]
     seg = raw / segment_name(0)
-    counts = _write_mcap(seg, spec, screen, start_ns, spans, episodes)
+    shown = screen
+    if spec.display_hz:
+        phase = random.Random(spec.seed).randrange(round(1e9 / spec.display_hz))
+        shown = RefreshedScreen(screen, spec.display_hz, start_ns + phase)
+    counts = _write_mcap(seg, spec, shown, start_ns, spans, episodes)
     clock = GoproClock(start_ns + round(spec.gopro_delay_s * 1e9), spec.drift_ppm)
     n = int((spec.duration_s - spec.gopro_delay_s) * float(video_rate(spec.gopro_fps)))
     frames = gopro_frames(
-        screen,
+        shown,
         clock,
         n,
         size=spec.gopro_size,

@@ -8,9 +8,14 @@ import shutil
 import numpy as np
 import pytest
 
-from server.pipeline.sync import SyncError, align, run_sync
+from server.pipeline.sync import SyncError, align, refresh_lock_warnings, run_sync
 from server.pipeline.sync_detect import FrameIds
-from server.pipeline.synthetic import SessionSpec, generate_session, render_gopro_clip
+from server.pipeline.synthetic import (
+    RefreshedScreen,
+    SessionSpec,
+    generate_session,
+    render_gopro_clip,
+)
 
 PI_EXPOSURE = (0.003, 0.003, "test")
 GP_EXPOSURE = (1 / 240, 1 / 240, "test")
@@ -146,3 +151,33 @@ def test_refuses_without_markers(tmp_path, one_phase):
     )
     with pytest.raises(SyncError, match="no usable sync phase"):
         run_sync(session)
+
+
+def test_one_phase_reports_what_unknown_drift_may_add(one_phase, two_phase):
+    one = align(one_phase.pi, one_phase.gp, PI_EXPOSURE, GP_EXPOSURE)
+    two = align(two_phase.pi, two_phase.gp, PI_EXPOSURE, GP_EXPOSURE)
+    video_s = one_phase.gp.times[-1]
+    assert 0 < one.drift_unknown_error_ms <= 100e-6 * video_s * 1e3
+    assert two.drift_unknown_error_ms is None
+
+
+def test_warns_when_the_sync_camera_is_locked_to_the_display_refresh():
+    period_30 = np.arange(200, dtype=np.int64) * 33_333_333
+    period_27 = np.arange(200, dtype=np.int64) * 37_037_037
+    ids = np.full(200, -1, np.int32)
+    assert "does not divide the refresh" in refresh_lock_warnings(FrameIds(period_30, ids))[0]
+    assert refresh_lock_warnings(FrameIds(period_27, ids)) == []
+
+
+def test_refreshed_screen_draws_changes_on_refresh(one_phase):
+    screen = one_phase.session.screen
+    period = 1e9 / 60
+    shown = RefreshedScreen(screen, 60.0, phase_ns=one_phase.session.session_start_ns)
+    start, schedule = screen.windows[0]
+    changes = shown.changes_between(start, start + schedule.end_ns + round(period))
+    assert len(changes) == len(schedule.ids)
+    for (t, marker), c, m in zip(changes, schedule.change_ns, schedule.ids, strict=True):
+        k = (t - one_phase.session.session_start_ns) / period
+        assert abs(k - round(k)) < 1e-3  # on a refresh
+        assert 0 <= t - (start + c) < period + 1  # the first refresh after the change
+        assert marker == m and shown.marker_at(t) == m
