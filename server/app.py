@@ -47,6 +47,8 @@ def create_app(settings: ServerSettings | None = None, executor: Executor | None
         description="Sessions from the recorder (tus uploads), GoPro files, jobs. "
         "Every /api call needs `Authorization: Bearer <token>`.",
         lifespan=lifespan,
+        docs_url=None,  # the interactive pages load scripts from a CDN; /openapi.json stays
+        redoc_url=None,
     )
     app.state.ctx = ctx
     app.state.catalog = catalog

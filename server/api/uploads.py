@@ -244,6 +244,7 @@ async def patch_upload(
     if content_type != "application/offset+octet-stream":
         return _error(415, "Content-Type must be application/offset+octet-stream")
     checksum = _parse_checksum(upload_checksum)
+    await anyio.to_thread.run_sync(_load, ctx, principal, upload_id)  # 4xx before any state
     live = ctx.live.setdefault(upload_id, Live())
     async with live.lock:
         upload = await anyio.to_thread.run_sync(_load, ctx, principal, upload_id)

@@ -87,3 +87,15 @@ def test_server_away_is_reported_and_nothing_deleted(tmp_path):
     report = upload_pending(pi, "http://127.0.0.1:9", "vtm_x", delete_confirmed=True)
     assert len(report.errors) == 1 and session_dir.name in report.errors[0]
     assert session_dir.exists() and report.deleted == []
+
+
+def test_free_space_floor_deletes_oldest_confirmed_first(server, tmp_path):
+    pi = tmp_path / "pi"
+    older = fx.make_session(pi, segments=1, frames=5, seed=6)
+    newer = fx.make_session(pi, segments=1, frames=5, seed=8)
+    recording = fx.make_session(pi, segments=1, frames=5, ended=False, seed=9)
+    kept = upload_pending(pi, server.url, server.device_token)  # no retention configured
+    assert kept.deleted == [] and older.exists() and newer.exists()
+    report = upload_pending(pi, server.url, server.device_token, free_space_floor=1 << 62)
+    assert report.deleted == [older.name, newer.name]  # below the floor: oldest first
+    assert recording.exists()  # never a session that is not confirmed and finished
