@@ -291,8 +291,9 @@ class RefreshedScreen:
         return 1e9 / self.refresh_hz
 
     def _refresh(self, t_ns: int, up: bool) -> int:
-        k = (t_ns - self.phase_ns) / self.period_ns
-        return self.phase_ns + round((math.ceil(k) if up else math.floor(k)) * self.period_ns)
+        k = (t_ns - self.phase_ns) / self.period_ns  # refreshes fall on whole ns, so round k
+        k = math.ceil(k - 1e-6) if up else math.floor(k + 1e-6)
+        return self.phase_ns + round(k * self.period_ns)
 
     def marker_at(self, t_ns: int) -> int | None:
         return self.screen.marker_at(self._refresh(t_ns, up=False))
