@@ -212,9 +212,7 @@ class Recorder:
                 self.source_factory,
                 self.disk_free,
                 on_disk_full=lambda _free: self._submit("disk_full", None),
-                on_failure=lambda exc: self._submit(
-                    "failure", None, f"{type(exc).__name__}: {exc}"
-                ),
+                on_failure=self._writer_failed,
             )
             session.start()
         except OSError as exc:

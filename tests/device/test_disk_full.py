@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import errno
+
+import pytest
+
 from device.controls import Pattern
 from device.recorder import RecorderState
 from shared.manifest import read_manifest
@@ -55,3 +59,41 @@ def test_floor_above_free_space_refuses_to_start(make_config, rig_factory, wait_
     wait_for(lambda: rig.recorder.state == RecorderState.DISK_FULL, what="disk full")
     assert rig.recorder.session is None and not list(config.data_dir.glob("*/session.json"))
     assert rig.controls.feedback.pattern == Pattern.DISK_FULL
+
+
+@pytest.mark.parametrize(
+    ("error", "state", "pattern", "reason"),
+    [
+        (OSError(errno.EIO, "Input/output error"), RecorderState.ERROR, Pattern.ERROR, "error"),
+        (
+            OSError(errno.ENOSPC, "No space left"),
+            RecorderState.DISK_FULL,
+            Pattern.DISK_FULL,
+            "disk_full",
+        ),
+    ],
+)
+def test_disk_errors_end_the_session_cleanly(
+    make_config, rig_factory, wait_for, error, state, pattern, reason
+):
+    failing = {"on": False}
+
+    def probe(_path):
+        if failing["on"]:
+            raise error
+        return 50 << 30
+
+    rig = rig_factory(make_config(thresholds={"disk_check_interval_s": 0.1}), disk_free=probe)
+    rig.recorder.start()
+    rig.press()
+    wait_for(lambda: rig.frames("sync") > 5, what="frames")
+    failing["on"] = True
+    wait_for(lambda: rig.recorder.state == state, what=str(state))
+    assert rig.controls.feedback.pattern == pattern
+    manifest = rig.recorder.finished[-1]
+    assert manifest.end_reason.startswith(reason) and manifest.ended_at is not None
+    session_dir = rig.config.data_dir / manifest.session_id
+    assert all(is_complete(session_dir / s.file) for s in read_manifest(session_dir).segments)
+    failing["on"] = False
+    rig.press()  # a short press tries again
+    wait_for(lambda: rig.recorder.state == RecorderState.SESSION, what="new session")

@@ -147,3 +147,27 @@ def test_v4l2_missing_device_is_gone_and_timestamps_are_exact():
     with pytest.raises(SourceGone, match="not present"):
         source.open()
     assert buffer_time_ns(1_765_620_071, 123_456) == 1_765_620_071_123_456_000
+
+
+def test_jitter_and_noise_options():
+    clock = SessionClock.start()
+    plain = SyntheticSource(
+        "t", 160, 120, 30, clock, SyntheticOptions(realtime=False, max_frames=20)
+    )
+    shaky = SyntheticSource(
+        "t",
+        160,
+        120,
+        30,
+        clock,
+        SyntheticOptions(realtime=False, max_frames=20, jitter_ns=2_000_000, noise=8.0),
+    )
+    plain.open()
+    shaky.open()
+    steady, jittered = list(plain.frames()), list(shaky.frames())
+    steps = np.diff([f.t_ns for f in jittered])
+    assert len(set(steps.tolist())) > 5 and np.all(np.abs(steps - 1e9 / 30) <= 4_000_001)
+    assert set(np.diff([f.t_ns for f in steady]).tolist()) <= {33_333_333, 33_333_334}
+    a = simplejpeg.decode_jpeg(steady[0].jpeg).astype(int)
+    b = simplejpeg.decode_jpeg(jittered[0].jpeg).astype(int)
+    assert 3 < np.abs(a - b).mean() < 20  # the same scene, with sensor noise
