@@ -180,4 +180,6 @@ def test_refreshed_screen_draws_changes_on_refresh(one_phase):
         k = (t - one_phase.session.session_start_ns) / period
         assert abs(k - round(k)) < 1e-3  # on a refresh
         assert 0 <= t - (start + c) < period + 1  # the first refresh after the change
-        assert marker == m and shown.marker_at(t) == m
+        assert marker == m
+        if t < start + schedule.end_ns:  # a last change pushed past the window's end is not shown
+            assert shown.marker_at(t) == m
