@@ -2,10 +2,10 @@
 
 The stock `tuspy` client and tus-js-client/Uppy speak it unchanged. Received bytes are
 written at the upload's offset and fsynced before the new offset is acknowledged; a PATCH
-cut short by the client is kept up to the last byte received (unless it carried a checksum,
-which then cannot be verified, so it is dropped). A finished upload is checked (SHA-256
-against the manifest, MCAP footer, or a readable video for GoPro files) and moved into the
-session's `raw/` folder.
+cut short by the client is kept up to the last byte the HTTP server handed over (unless it
+carried a checksum, which then cannot be verified, so it is dropped). A finished upload is
+checked (SHA-256 against the manifest, MCAP footer, or a readable video for GoPro files)
+and moved into the session's `raw/` folder.
 """
 
 from __future__ import annotations

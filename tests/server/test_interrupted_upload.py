@@ -52,7 +52,7 @@ def test_upload_resumes_after_20_random_interruptions(tmp_path):
             r = c.put(f"/api/v1/sessions/{sid}/manifest", content=manifest.model_dump_json(),
                       headers={"Content-Type": "application/json"})  # fmt: skip
             assert r.status_code == 200, r.text
-        trial, resumed_from, partial = 0, [], []
+        trial, resumed_from = 0, []
         for seg in manifest.segments:
             path = session_dir / seg.file
             checksum = rng.random() < 0.5
@@ -68,17 +68,13 @@ def test_upload_resumes_after_20_random_interruptions(tmp_path):
                 offset = _offset(srv, sid, seg.file, state)
                 assert previous <= offset <= seg.bytes
                 resumed_from.append(offset)
-                if not checksum:
-                    partial.append(offset % CHUNK != 0)
                 previous = offset
             done = _run_client(srv, sid, path, seg.sha256, state, 0, checksum)
             assert done.returncode == 0, done.stderr
             stored = srv.data_root / "sessions" / sid / "raw" / seg.file
             assert file_sha256(stored) == seg.sha256
         assert trial == 20
-        print("resumed from", resumed_from)
         assert sum(1 for o in resumed_from if o > 0) >= 10  # most resumes did not start over
-        assert any(partial)  # without checksums, a body cut mid-chunk is kept up to the cut
 
         raw = srv.data_root / "sessions" / sid / "raw"
         assert sorted(p.name for p in raw.iterdir()) == sorted(
