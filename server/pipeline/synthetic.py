@@ -209,29 +209,28 @@ def render_gopro_clip(
     screen: SyncScreen,
     out: Path,
     *,
-    session_start_ns: int,
-    session_stop_ns: int,
     offset_ns: int,
+    session_stop_ns: int,
     drift_ppm: float,
     size: tuple[int, int] = (960, 720),
     fps: float = 59.94,
     exposure_s: float = 1 / 240,
     seed: int = 0,
 ) -> Path:
-    """A GoPro clip filming `screen` from `session_start_ns` to `session_stop_ns`.
+    """Write `out` (one chapter): what a GoPro filming `screen` records.
 
-    The clip's time 0 is session time `offset_ns`; its clock runs `drift_ppm` fast. `out`
-    is the file to write (one chapter).
+    The clip's time 0 is session time `offset_ns` (when the GoPro started) and its clock
+    runs `drift_ppm` fast: session_ns = offset_ns + (1 + drift_ppm 1e-6) * clip_s * 1e9.
+    It records until session time `session_stop_ns`.
     """
     clock = GoproClock(offset_ns, drift_ppm)
-    first = max(0, int(np.ceil((session_start_ns - offset_ns) / clock.scale * 1e-9 * fps)))
     n = int((session_stop_ns - offset_ns) / clock.scale * 1e-9 * float(video_rate(fps)))
+    if n < 1:
+        raise ValueError("session_stop_ns must come after offset_ns")
     frames = gopro_frames(screen, clock, n, size=size, fps=fps, exposure_s=exposure_s, seed=seed)
-    shifted = ((i - first, img) for i, img in frames if i >= first)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp_dir = out.parent
-    (path,) = write_gopro_chapters(shifted, tmp_dir, size, fps, exposure_s, recording=9999)
+    (path,) = write_gopro_chapters(frames, out.parent, size, fps, exposure_s, recording=9999)
     path.replace(out)
     return out
 

@@ -143,9 +143,8 @@ def test_refuses_without_markers(tmp_path, one_phase):
     render_gopro_clip(
         one_phase.session.screen,
         session / "raw" / "gopro" / "GX010001.MP4",
-        session_start_ns=one_phase.session.session_start_ns + 10**10,  # after the phase
+        offset_ns=one_phase.session.session_start_ns + 10**10,  # after the phase
         session_stop_ns=one_phase.session.session_start_ns + 12 * 10**9,
-        offset_ns=one_phase.session.session_start_ns,
         drift_ppm=0.0,
         size=(160, 120),
     )
@@ -183,3 +182,25 @@ def test_refreshed_screen_draws_changes_on_refresh(one_phase):
         assert marker == m
         if t < start + schedule.end_ns:  # a last change pushed past the window's end is not shown
             assert shown.marker_at(t) == m
+
+
+def test_render_gopro_clip_has_the_clock_it_was_given(tmp_path, one_phase):
+    """The demo's path: a recorded session plus a GoPro clip rendered of the same screen."""
+    session = tmp_path / "demo"
+    shutil.copytree(one_phase.session.session_dir / "raw", session / "raw")
+    for clip in (session / "raw" / "gopro").iterdir():
+        clip.unlink()
+    start = one_phase.session.session_start_ns
+    offset_ns = start + 700_000_000
+    render_gopro_clip(
+        one_phase.session.screen,
+        session / "raw" / "gopro" / "GX010042.MP4",
+        offset_ns=offset_ns,
+        session_stop_ns=start + 11 * 10**9,
+        drift_ppm=60.0,
+        size=(320, 240),
+    )
+    result = run_sync(session)
+    t = np.array([0.0, 10.0])
+    truth = offset_ns + (1 + 60e-6) * t * 1e9
+    assert np.abs(np.asarray(result.session_ns(t)) - truth).max() / 1e6 < MAX_ERROR_MS
