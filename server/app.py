@@ -35,6 +35,7 @@ def create_app(settings: ServerSettings | None = None, executor: Executor | None
 
     @asynccontextmanager
     async def lifespan(_app: FastAPI):
+        uploads_api.expire_stale_uploads(ctx, settings.upload_expiry_days * 86400)
         executor.start()
         log.info("serving data root %s (catalog version %d)", root.root, version)
         yield

@@ -17,6 +17,7 @@ class ServerSettings(BaseSettings):
     database_url: str | None = Field(None, description="SQLAlchemy URL; default SQLite file")
     max_upload_bytes: int = Field(64 * GIB, gt=0, description="largest file one upload may be")
     max_manifest_bytes: int = Field(16 << 20, gt=0)
+    upload_expiry_days: float = Field(14.0, gt=0, description="unfinished uploads kept this long")
     job_workers: int = Field(2, ge=1, le=64)
     job_lease_s: float = Field(60.0, gt=0)
     job_max_attempts: int = Field(3, ge=1)

@@ -45,3 +45,7 @@ class Unprocessable(ServiceError):
 
 class ChecksumMismatch(ServiceError):
     status = 460  # tus checksum extension
+
+
+class InsufficientStorage(ServiceError):
+    status = 507  # the data disk is full: the client keeps its bytes and retries later

@@ -13,6 +13,7 @@ from __future__ import annotations
 import asyncio
 import base64
 import binascii
+import errno
 import hashlib
 import logging
 import os
@@ -21,6 +22,7 @@ from dataclasses import dataclass, field
 
 import anyio
 from fastapi import APIRouter, Depends, Header, Request, Response
+from sqlalchemy import select
 from starlette.requests import ClientDisconnect
 
 from server.catalog import SessionRow, Upload, now
@@ -31,6 +33,7 @@ from server.errors import (
     Conflict,
     Forbidden,
     Gone,
+    InsufficientStorage,
     NotFound,
     ServiceError,
     TooLarge,
@@ -317,8 +320,10 @@ async def _receive(ctx: ServerContext, request: Request, upload: Upload, live: L
     sink = _Sink(ctx.root.upload_part(upload.id), upload.offset, upload.length, sha, checksum)
     try:
         complete = await _drain(request, sink, upload.length)
-    except BaseException:
+    except BaseException as exc:
         await anyio.to_thread.run_sync(sink.rollback)
+        if isinstance(exc, OSError) and exc.errno == errno.ENOSPC:
+            raise InsufficientStorage("the server's data disk is full; try again later") from exc
         raise
     if not complete:
         log.info("upload %s: client went away at %d", upload.id, sink.pos)
@@ -380,7 +385,8 @@ def _hasher_at(ctx: ServerContext, upload: Upload, live: Live):
 
 def _store_offset(ctx: ServerContext, upload_id: str, offset: int) -> None:
     with ctx.catalog.session() as s:
-        s.get(Upload, upload_id).offset = offset
+        u = s.get(Upload, upload_id)
+        u.offset, u.updated_at = offset, now()
 
 
 async def _finish(ctx: ServerContext, upload: Upload, live: Live) -> None:
@@ -411,3 +417,18 @@ def _mark_done(ctx: ServerContext, upload_id: str) -> None:
     with ctx.catalog.session() as s:
         u = s.get(Upload, upload_id)
         u.state, u.updated_at = "done", now()
+
+
+def expire_stale_uploads(ctx: ServerContext, max_age_s: float) -> int:
+    """Drop unfinished uploads untouched for `max_age_s` (their clients start again)."""
+    cutoff = now() - max_age_s
+    with ctx.catalog.session() as s:
+        stale = s.scalars(
+            select(Upload).where(Upload.state == "open", Upload.updated_at < cutoff)
+        ).all()
+        for u in stale:
+            u.state, u.error = "terminated", "expired: no bytes for too long"
+            ctx.root.upload_part(u.id).unlink(missing_ok=True)
+    if stale:
+        log.info("%d unfinished uploads expired", len(stale))
+    return len(stale)

@@ -248,3 +248,28 @@ def test_bad_tus_headers(srv, session, tus):
         assert c.head("/api/v1/uploads/doesnotexist", headers=tus.TUS).status_code == 404
         assert c.delete(loc, headers=tus.TUS).status_code == 204
         assert c.head(loc, headers=tus.TUS).status_code == 410
+
+
+def test_stale_unfinished_uploads_expire(srv, session, tmp_path, tus):
+    from server.api.uploads import expire_stale_uploads
+    from server.catalog import Catalog
+    from server.config import ServerSettings
+    from server.context import ServerContext
+    from server.storage import DataRoot
+
+    session_dir, manifest = session
+    with srv.client(srv.device_token) as c:
+        loc = tus.create(c, manifest.session_id, "segment_0001.mcap", manifest.segments[1].bytes)
+        loc = loc.headers["Location"]
+        assert tus.patch(c, loc, 0, b"\x89MCAP0\r\n").status_code == 204
+    settings = ServerSettings(data=srv.data_root)
+    catalog = Catalog(settings.resolved_database_url())
+    ctx = ServerContext(settings, DataRoot(srv.data_root), catalog, executor=None)
+    assert expire_stale_uploads(ctx, max_age_s=3600) == 0  # fresh: kept
+    upload_id = loc.rsplit("/", 1)[1]
+    assert (srv.data_root / "uploads" / f"{upload_id}.part").exists()
+    assert expire_stale_uploads(ctx, max_age_s=-1) >= 1  # as if untouched for long
+    catalog.dispose()
+    with srv.client(srv.device_token) as c:
+        assert c.head(loc, headers=tus.TUS).status_code == 410
+    assert not (srv.data_root / "uploads" / f"{upload_id}.part").exists()
