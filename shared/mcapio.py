@@ -26,6 +26,7 @@ from mcap_protobuf.schema import build_file_descriptor_set
 from shared import topics
 
 CHUNK_SIZE = 1 << 20
+_MAGIC = b"\x89MCAP0\r\n"
 PROFILE = ""  # foxglove images are protobuf; no ROS profile
 
 
@@ -172,11 +173,16 @@ class ScanResult:
     error: str | None = None  # why reading stopped early, if it did
 
 
-def _check_magic(f: BinaryIO, path: Path) -> None:
+def _check_magic(f: BinaryIO, path: Path) -> bool:
+    """True if the file starts with the MCAP magic; False if it was cut before the magic
+    was complete (a crash right after the file was created: empty, nothing to recover)."""
     head = f.read(8)
     f.seek(0)
-    if head != b"\x89MCAP0\r\n":
-        raise SegmentError(f"{path.name} is not an MCAP file (bad magic)")
+    if head == _MAGIC:
+        return True
+    if _MAGIC.startswith(head):
+        return False
+    raise SegmentError(f"{path.name} is not an MCAP file (bad magic)")
 
 
 def iter_records(path: Path, scan: ScanResult) -> Iterator[Message]:
@@ -187,7 +193,9 @@ def iter_records(path: Path, scan: ScanResult) -> Iterator[Message]:
     """
     path = Path(path)
     with open(path, "rb") as f:
-        _check_magic(f, path)
+        if not _check_magic(f, path):
+            scan.error = "cut before the MCAP header was written"
+            return
         reader = StreamReader(f, emit_chunks=True, record_size_limit=1 << 31)
         try:
             for record in reader.records:

@@ -121,3 +121,15 @@ def test_recorder_recovers_unfinished_sessions_at_start(tmp_path, make_config):
     recorder.shutdown()
     manifest = read_manifest(session)
     assert manifest.end_reason == "recovered" and is_complete(session / "segment_0000.mcap")
+
+
+def test_recover_a_session_killed_right_after_a_new_segment(tmp_path):
+    session, _ = _open_session(tmp_path)
+    (session / "segment_0001.mcap").write_bytes(b"")  # created, nothing written yet
+    result = runner.invoke(app, ["recover", str(session)])
+    assert result.exit_code == 0, result.stderr
+    manifest = read_manifest(session)
+    assert manifest.end_reason == "recovered" and manifest.streams[0].frames == 60
+    assert [s.file for s in manifest.segments] == ["segment_0000.mcap", "segment_0001.mcap"]
+    assert is_complete(session / "segment_0001.mcap")
+    assert (session / "segment_0001.mcap.damaged").exists()

@@ -120,3 +120,15 @@ def test_writer_never_overwrites(tmp_path):
     _write(path, n=2)
     with pytest.raises(FileExistsError):
         SegmentWriter(path)
+
+
+def test_a_file_cut_before_its_header_repairs_to_an_empty_segment(tmp_path):
+    for name, content in (("segment_0000.mcap", b""), ("segment_0001.mcap", b"\x89MCA")):
+        path = tmp_path / name
+        path.write_bytes(content)
+        stats, scan = scan_segment(path)
+        assert stats.messages == 0 and not scan.complete and "header" in scan.error
+        report = repair_segment(path)
+        assert report is not None and report.messages == 0
+        assert is_complete(path) and list(read_images(path)) == []
+        assert (tmp_path / f"{name}.damaged").read_bytes() == content
