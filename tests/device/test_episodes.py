@@ -112,3 +112,30 @@ def test_short_press_toggles_and_long_press_stops_open_episode_first(
     rig.press()
     wait_for(lambda: rig.recorder.session is not None, what="second session")
     assert rig.recorder.session.id != manifest.session_id
+
+
+def test_sync_camera_films_the_screen_of_the_session(synthetic):
+    """What another engineer renders as the GoPro clip (`synthetic.screen`) is what the
+    recorded sync stream shows: same marker ids at the same session times."""
+    import cv2
+    import numpy as np
+
+    from shared.mcapio import read_session_images
+
+    detector = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_1000))
+    (a0, a1), (b0, b1) = synthetic.sync_windows_ns
+    frames = list(read_session_images(synthetic.session_dir, topics.SYNC_IMAGE))
+    inside = [f for f in frames if a0 <= f.log_time_ns < a1 or b0 <= f.log_time_ns < b1]
+    outside = [f for f in frames if a1 + 1e8 < f.log_time_ns < b0 - 1e8]
+    assert len(inside) > 60 and outside
+
+    def ids(jpeg: bytes) -> list[int]:
+        gray = simplejpeg.decode_jpeg(jpeg, colorspace="GRAY")[..., 0]
+        found = detector.detectMarkers(gray)[1]
+        return [] if found is None else [int(i) for i in np.asarray(found).ravel()]
+
+    matches = sum(ids(f.jpeg) == [synthetic.screen.marker_at(f.log_time_ns)] for f in inside)
+    assert matches >= 0.9 * len(inside)  # a 2 ms exposure rarely straddles a change
+    assert all(ids(f.jpeg) == [] for f in outside[::10])  # no screen between the phases
+    seen = {synthetic.screen.marker_at(f.log_time_ns) for f in inside}
+    assert all(100 <= i <= 999 for i in seen) and len(seen) > 15
