@@ -94,7 +94,7 @@ class WriterThread(threading.Thread):
         self.free_bytes: int | None = None
         self.heartbeat = time.monotonic()
         # capture-to-disk latency (fsync done - capture time) of recent frames, ns
-        self.latencies_ns: deque[int] = deque(maxlen=1_000_000)
+        self.latencies_ns: deque[int] = deque(maxlen=100_000)
         self._hasher = ThreadPoolExecutor(1, thread_name_prefix="sha256")
         self._hashing: list[Future] = []
         self._index = 0
