@@ -50,14 +50,21 @@ def session_error_ms(root: Path, spec: SessionSpec) -> tuple[float, dict]:
     return float(np.abs(err).max()), info
 
 
-def accuracy(phase_s: float, seeds: int, end_phase: bool = True, label: str = "") -> list[float]:
+def accuracy(
+    phase_s: float,
+    seeds: int,
+    end_phase: bool = True,
+    label: str = "",
+    durations: tuple[int, ...] = DURATIONS_S,
+    **spec_fields,
+) -> list[float]:
     rng = np.random.default_rng(2026)
     errors = []
     with tempfile.TemporaryDirectory() as tmp:
         for k in range(seeds):
             spec = SessionSpec(
                 seed=100 + k,
-                duration_s=float(DURATIONS_S[k % len(DURATIONS_S)]),
+                duration_s=float(durations[k % len(durations)]),
                 phase_s=phase_s,
                 end_phase=end_phase,
                 drift_ppm=float(rng.uniform(-100, 100)),
@@ -65,6 +72,7 @@ def accuracy(phase_s: float, seeds: int, end_phase: bool = True, label: str = ""
                 pi_size=(640, 480),
                 tactile=False,
                 dense_only_in_phases=True,
+                **spec_fields,
             )
             try:
                 e, info = session_error_ms(Path(tmp) / str(k), spec)
@@ -144,6 +152,11 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--quick", action="store_true", help="shorter phases and clip (~2 min)")
     ap.add_argument("--skip-throughput", action="store_true")
     ap.add_argument("--skip-accuracy", action="store_true")
+    ap.add_argument(
+        "--refresh",
+        action="store_true",
+        help="also: changes drawn on a 60 Hz display refresh, sync camera at 30 vs 27 fps",
+    )
     args = ap.parse_args(argv if argv is not None else [])
     t0 = time.perf_counter()
     if not args.skip_accuracy:
@@ -155,6 +168,11 @@ def main(argv: list[str] | None = None) -> None:
             summarize("start+end phases 6 s", accuracy(6.0, 10))
             print("accuracy, start phase only (15 s; drift unknown, so it grows with length):")
             summarize("start phase only", accuracy(15.0, 4, end_phase=False, label="1ph "))
+    if args.refresh:
+        for fps in (30.0, 27.0):
+            print(f"accuracy, display refresh 60 Hz, sync camera {fps:.0f} fps, 15 s phases:")
+            errors = accuracy(15.0, 4, durations=(300,), display_hz=60.0, pi_fps=fps)
+            summarize(f"60 Hz display, {fps:.0f} fps sync camera", errors)
     if not args.skip_throughput:
         print("throughput:")
         throughput(4.0 if args.quick else 10.0)
