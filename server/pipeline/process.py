@@ -247,8 +247,8 @@ def render_summary_text(summary: ProcessSummary) -> str:
     drift = (
         f"{s.drift_ppm:+.1f} ppm"
         if s.drift_known
-        else f"unknown (one sync phase: up to {s.drift_unknown_error_ms:.0f} ms more error at "
-        f"{PLAUSIBLE_DRIFT_PPM:.0f} ppm)"
+        else f"unknown ({'one sync phase' if s.windows < 2 else 'sync phases too close'}: up "
+        f"to {s.drift_unknown_error_ms:.1f} ms more error at {PLAUSIBLE_DRIFT_PPM:.0f} ppm)"
     )
     lines = [
         f"session {summary.session_id}",

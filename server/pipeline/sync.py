@@ -23,7 +23,7 @@ from shared.topics import SYNC_IMAGE
 
 MIN_MATCHES = 20  # matched changes needed at all
 MIN_PHASE_MATCHES = 10  # matched changes for a stretch to count as a sync phase
-MIN_DRIFT_SPAN_S = 20.0  # phases closer than this do not pin the drift
+MIN_DRIFT_SPAN_S = 10.0  # phases closer than this do not pin the drift
 PHASE_GAP_S = 5.0  # matched changes further apart than this belong to different phases
 JITTER_TOL_S = 0.001  # timestamp jitter allowed beyond each bracket
 MAX_REJECTED_FRACTION = 0.1
