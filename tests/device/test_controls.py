@@ -102,3 +102,17 @@ def test_patterns_differ_per_state_and_drive_the_led(wait_for):
     assert all(0.05 < g < 1.0 for g in gaps)
     assert {s.state for s in changes} == {True, False}
     feedback.close()
+
+
+def test_buzzer_beeps_on_episode_start_and_stop(wait_for):
+    pins = MockFactory()
+    feedback = Feedback(27, buzzer_pin=22, pin_factory=pins)
+    buzzer = pins.pin(22)
+    feedback.on_state(RecorderState.SESSION, False)
+    assert not any(s.state for s in buzzer.states)  # no beep for the first state
+    feedback.on_state(RecorderState.EPISODE, False)
+    wait_for(lambda: [s.state for s in buzzer.states].count(True) == 1, what="one beep")
+    wait_for(lambda: buzzer.state is False, what="the beep to end")
+    feedback.on_state(RecorderState.SESSION, False)
+    wait_for(lambda: [s.state for s in buzzer.states].count(True) == 3, what="two more beeps")
+    feedback.close()

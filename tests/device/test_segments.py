@@ -63,3 +63,26 @@ def test_status_reports_session_episode_fps_and_disk(make_config, rig_factory, w
     assert [s["name"] for s in current["streams"]] == ["sync", "tactile_left", "tactile_right"]
     assert all(s["frames"] > 0 and s["drops"] >= 0 and s["connected"] for s in current["streams"])
     assert current["free_bytes"] > 0
+
+
+def test_full_queues_are_counted_as_drops(make_config, wait_for):
+    """Cameras faster than the disk: every frame is either written or counted as a drop."""
+    from device.sources.synthetic import SyntheticOptions, SyntheticSource
+
+    def factory(camera, clock):
+        opts = SyntheticOptions(pattern="preencoded", realtime=False, max_frames=600)
+        return SyntheticSource(camera.name, 640, 480, 30, clock, opts)
+
+    config = make_config(thresholds={"queue_frames": 2}, start_session_at_boot=True)
+    recorder = Recorder(config, source_factory=factory, write_status_file=False)
+    recorder.start()
+    wait_for(lambda: recorder.session is not None, what="session")
+    session = recorder.session
+    wait_for(lambda: not any(c.is_alive() for c in session.captures), what="sources done")
+    recorder.shutdown()
+    manifest = read_manifest(session.dir)
+    assert sum(s.drops for s in manifest.streams) > 0
+    for stream in manifest.streams:
+        assert stream.frames + stream.drops == 600
+        on_disk = list(read_session_images(session.dir, stream.topic))
+        assert len(on_disk) == stream.frames
