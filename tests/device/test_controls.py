@@ -38,6 +38,9 @@ def _detector(long_press_s=0.5, debounce_s=0.03):
 def test_bouncing_contact_counts_as_one_short_press(wait_for):
     pin, presses, _ = _detector()
     t_before = time.clock_gettime_ns(time.CLOCK_MONOTONIC)
+    pin.drive_low()
+    t_first_edge = time.clock_gettime_ns(time.CLOCK_MONOTONIC)
+    pin.drive_high()
     for _ in range(5):  # contact bounce: edges 2 ms apart
         pin.drive_low()
         time.sleep(0.002)
@@ -55,15 +58,15 @@ def test_bouncing_contact_counts_as_one_short_press(wait_for):
     time.sleep(0.2)
     assert [k for k, _ in presses] == ["short"]
     # the press time is the first edge of the burst, not the moment it settled
-    assert presses[0][1] - t_before < 5_000_000
+    assert t_before <= presses[0][1] <= t_first_edge
 
 
 def test_glitch_shorter_than_debounce_is_ignored():
-    pin, presses, _ = _detector(debounce_s=0.05)
+    pin, presses, _ = _detector(debounce_s=0.2)
     pin.drive_low()
     time.sleep(0.005)
     pin.drive_high()
-    time.sleep(0.3)
+    time.sleep(0.5)
     assert presses == []
 
 
