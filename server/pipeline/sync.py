@@ -68,7 +68,8 @@ class SyncResult(BaseModel):
     drift_ppm: float
     drift_known: bool
     n_matches: int
-    n_rejected: int
+    n_seen_both: int = Field(description="sync-camera changes with a same-ids GoPro change")
+    n_rejected: int = Field(description="of those, how many contradict the mapping")
     residual_rms_ms: float
     residual_max_ms: float
     feasible_width_ms: float = Field(
@@ -198,6 +199,7 @@ def align(
         estimate_scale,
         feasible_width_ms=width * 1e3,
         uncertainty_ms=sd_ms,
+        n_seen_both=n_seen,
         warnings=refresh_lock_warnings(pi_frames),
         drift_unknown_error_ms=None if estimate_scale else _drift_unknown_ms(matches, t_end),
         sync_camera=_summary(pi_frames, pi, pi_exposure),
@@ -338,7 +340,7 @@ def _result(
         drift_ppm=(mapping.scale - 1) * 1e6,
         drift_known=estimate_scale,
         n_matches=int(inl.sum()),
-        n_rejected=fit.rejected,  # by the bracket fit; see also n_seen_both
+        n_rejected=fields["n_seen_both"] - int(inl.sum()),
         residual_rms_ms=float(np.sqrt(np.mean(resid_ms[inl] ** 2))),
         residual_max_ms=float(np.max(np.abs(resid_ms[inl]))),
         margin_ms=fit.margin_s * 1e3,

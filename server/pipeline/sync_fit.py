@@ -48,14 +48,6 @@ class Changes:
     def __len__(self) -> int:
         return len(self.lo)
 
-    @property
-    def mid(self) -> np.ndarray:
-        return (self.lo + self.hi) / 2
-
-    @property
-    def half(self) -> np.ndarray:
-        return (self.hi - self.lo) / 2
-
 
 def extract_changes(
     times_s: np.ndarray, ids: np.ndarray, exposure_s: tuple[float, float]
@@ -169,18 +161,6 @@ class Mapping:
         return self.offset_s + self.scale * gopro_s
 
 
-@dataclass(frozen=True)
-class IntervalFit:
-    posterior: Posterior
-    inliers: np.ndarray  # mask over the matches given to fit_intervals
-    margin_s: float  # the largest smallest-distance inside every bracket (< 0: none feasible)
-    rejected: int
-
-    @property
-    def mapping(self) -> Mapping:
-        return self.posterior.mapping
-
-
 class _Lp:
     """Constraints `o + u*k_lo <= c_lo` and `-o - u*k_hi <= c_hi`, o in ms, u in ppm."""
 
@@ -205,67 +185,6 @@ def _solve(c, a_ub, b_ub, bounds) -> np.ndarray:
     if res.status != 0:
         raise FitError(f"linear program failed: {res.message}")
     return res.x
-
-
-def _violations(lp: _Lp, drift_ppm_bound: float) -> np.ndarray:
-    """Per match, the least L1 violation of its bracket constraints (ms)."""
-    a, b = lp.rows()
-    n = lp.n
-    slack = np.zeros((2 * n, n))
-    slack[np.arange(n), np.arange(n)] = -1
-    slack[n + np.arange(n), np.arange(n)] = -1
-    c = np.concatenate([[0, 0], np.ones(n)])
-    bounds = [(None, None), (-drift_ppm_bound, drift_ppm_bound)] + [(0, None)] * n
-    x = _solve(c, np.hstack([a, slack]), b, bounds)
-    return x[2:]
-
-
-def _centre(lp: _Lp, drift_ppm_bound: float) -> tuple[float, float, float]:
-    """(o ms, u ppm, margin ms) maximising the smallest slack of every constraint."""
-    a, b = lp.rows()
-    a = np.hstack([a, np.ones((len(a), 1))])
-    bounds = [(None, None), (-drift_ppm_bound, drift_ppm_bound), (None, None)]
-    o, u, d = _solve([0, 0, -1], a, b, bounds)
-    return o, u, d
-
-
-def fit_intervals(
-    m: Matches, estimate_scale: bool, tol_s: float, max_rounds: int = 6
-) -> IntervalFit:
-    """The centre of the (offset, scale) region that every consistent match allows."""
-    bound = MAX_DRIFT * 1e6 if estimate_scale else 0.0
-    b_centre = float(np.mean(m.b_mid))
-    keep = np.ones(len(m), bool)
-    for _ in range(max_rounds):
-        viol = _violations(_Lp(m.take(keep), b_centre, tol_s * 1e3), bound)
-        bad = viol > 1e-6
-        if not bad.any():
-            break
-        idx = np.flatnonzero(keep)
-        keep[idx[bad]] = False
-        if keep.sum() < 2:
-            raise FitError("no two matched marker changes agree with each other")
-    _, _, margin = _centre(_Lp(m.take(keep), b_centre, 0.0), bound)
-    post = posterior_mean(m.take(keep), estimate_scale, max(0.0, -margin) * 1e-3)
-    return IntervalFit(post, keep, margin * 1e-3, int((~keep).sum()))
-
-
-def region_extent(m: Matches, fit: IntervalFit, estimate_scale: bool, at_s: float) -> float:
-    """Width (s) of the Pi times the feasible region maps GoPro time `at_s` to.
-
-    The region is the bracket constraints of the inliers, relaxed by the centre's margin
-    when the centre lies outside some bracket (timestamp jitter).
-    """
-    bound = MAX_DRIFT * 1e6 if estimate_scale else 0.0
-    b_centre = float(np.mean(m.b_mid))
-    relax = max(0.0, -fit.margin_s) * 1e3 + 1e-9
-    lp = _Lp(m.take(fit.inliers), b_centre, relax)
-    a, b = lp.rows()
-    k = (at_s * 1e3 - lp.bc) * 1e-6
-    bounds = [(None, None), (-bound, bound)]
-    lo = _solve([1, k], a, b, bounds)
-    hi = _solve([-1, -k], a, b, bounds)
-    return ((hi[0] + k * hi[1]) - (lo[0] + k * lo[1])) * 1e-3
 
 
 def _extent_box(lp: _Lp, bound: float) -> tuple[float, float, float, float]:
@@ -325,3 +244,79 @@ def posterior_mean(m: Matches, estimate_scale: bool, relax_s: float, n: int = 81
     cov = (d * w) @ d.T
     scale = 1 + u * 1e-6
     return Posterior(Mapping((o + lp.bc - scale * lp.bc) * 1e-3, scale), cov, lp.bc)
+
+
+@dataclass(frozen=True)
+class IntervalFit:
+    posterior: Posterior
+    inliers: np.ndarray  # mask over the matches given to fit_intervals
+    margin_s: float  # the largest smallest-distance inside every bracket (< 0: none feasible)
+
+    @property
+    def mapping(self) -> Mapping:
+        return self.posterior.mapping
+
+
+def _violations(lp: _Lp, drift_ppm_bound: float) -> np.ndarray:
+    """Per match, the least L1 violation of its bracket constraints (ms)."""
+    a, b = lp.rows()
+    n = lp.n
+    slack = np.zeros((2 * n, n))
+    slack[np.arange(n), np.arange(n)] = -1
+    slack[n + np.arange(n), np.arange(n)] = -1
+    c = np.concatenate([[0, 0], np.ones(n)])
+    bounds = [(None, None), (-drift_ppm_bound, drift_ppm_bound)] + [(0, None)] * n
+    x = _solve(c, np.hstack([a, slack]), b, bounds)
+    return x[2:]
+
+
+def _centre(lp: _Lp, drift_ppm_bound: float) -> tuple[float, float, float]:
+    """(o ms, u ppm, margin ms) maximising the smallest slack of every constraint."""
+    a, b = lp.rows()
+    a = np.hstack([a, np.ones((len(a), 1))])
+    bounds = [(None, None), (-drift_ppm_bound, drift_ppm_bound), (None, None)]
+    o, u, d = _solve([0, 0, -1], a, b, bounds)
+    return o, u, d
+
+
+def fit_intervals(
+    m: Matches, estimate_scale: bool, tol_s: float, max_rounds: int = 6
+) -> IntervalFit:
+    """Drop matches whose brackets no mapping can honour (within `tol_s`), then estimate.
+
+    Each round solves the least-L1-violation mapping and drops every match it still
+    violates; the estimate is the posterior mean over the consistent matches.
+    """
+    bound = MAX_DRIFT * 1e6 if estimate_scale else 0.0
+    b_centre = float(np.mean(m.b_mid))
+    keep = np.ones(len(m), bool)
+    for _ in range(max_rounds):
+        viol = _violations(_Lp(m.take(keep), b_centre, tol_s * 1e3), bound)
+        bad = viol > 1e-6
+        if not bad.any():
+            break
+        idx = np.flatnonzero(keep)
+        keep[idx[bad]] = False
+        if keep.sum() < 2:
+            raise FitError("no two matched marker changes agree with each other")
+    _, _, margin = _centre(_Lp(m.take(keep), b_centre, 0.0), bound)
+    post = posterior_mean(m.take(keep), estimate_scale, max(0.0, -margin) * 1e-3)
+    return IntervalFit(post, keep, margin * 1e-3)
+
+
+def region_extent(m: Matches, fit: IntervalFit, estimate_scale: bool, at_s: float) -> float:
+    """Width (s) of the Pi times the feasible region maps GoPro time `at_s` to.
+
+    The region is the bracket constraints of the inliers, relaxed by the centre's margin
+    when the centre lies outside some bracket (timestamp jitter).
+    """
+    bound = MAX_DRIFT * 1e6 if estimate_scale else 0.0
+    b_centre = float(np.mean(m.b_mid))
+    relax = max(0.0, -fit.margin_s) * 1e3 + 1e-9
+    lp = _Lp(m.take(fit.inliers), b_centre, relax)
+    a, b = lp.rows()
+    k = (at_s * 1e3 - lp.bc) * 1e-6
+    bounds = [(None, None), (-bound, bound)]
+    lo = _solve([1, k], a, b, bounds)
+    hi = _solve([-1, -k], a, b, bounds)
+    return ((hi[0] + k * hi[1]) - (lo[0] + k * lo[1])) * 1e-3

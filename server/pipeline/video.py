@@ -35,7 +35,6 @@ class Chapter:
 
 @dataclass(frozen=True)
 class GrayFrame:
-    chapter: int
     index: int  # frame index across chapters
     time_s: float  # video time across chapters
     gray: np.ndarray
@@ -118,7 +117,7 @@ def luma(frame: av.VideoFrame) -> np.ndarray:
 def iter_gray_frames(chapters: list[Chapter], threads: int = 0) -> Iterator[GrayFrame]:
     """Every frame of every chapter, in order, as luma with its video time."""
     index = 0
-    for ci, chapter in enumerate(chapters):
+    for chapter in chapters:
         with av.open(str(chapter.path)) as container:
             stream = container.streams.video[0]
             stream.thread_type = "AUTO"
@@ -128,7 +127,7 @@ def iter_gray_frames(chapters: list[Chapter], threads: int = 0) -> Iterator[Gray
             first_pts = stream.start_time or 0
             for frame in container.decode(stream):
                 t = float((frame.pts - first_pts) * tb) if frame.pts is not None else 0.0
-                yield GrayFrame(ci, index, chapter.start_s + t, luma(frame))
+                yield GrayFrame(index, chapter.start_s + t, luma(frame))
                 index += 1
 
 
