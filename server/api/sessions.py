@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Literal
 
-from fastapi import APIRouter, Depends, Request
+from fastapi import APIRouter, Depends, Path, Request
 from pydantic import BaseModel
 from sqlalchemy import select
 
@@ -27,6 +27,7 @@ from server.sessions import (
 from shared.manifest import SessionId, SessionManifest
 
 router = APIRouter(prefix="/api/v1", tags=["sessions"])
+INT64_MAX = 2**63 - 1  # the catalog's integer range
 
 
 class WhoAmI(BaseModel):
@@ -110,7 +111,7 @@ def queue_job(
 
 @router.get("/jobs/{job_id}", response_model=JobView)
 def job(
-    job_id: int,
+    job_id: int = Path(..., ge=1, le=INT64_MAX),
     principal: Principal = Depends(authenticate),
     ctx: ServerContext = Depends(get_context),
 ) -> JobView:

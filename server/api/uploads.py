@@ -54,6 +54,7 @@ log = logging.getLogger(__name__)
 TUS_VERSION = "1.0.0"
 CHECKSUMS = {"sha1": hashlib.sha1, "sha256": hashlib.sha256, "md5": hashlib.md5}
 WRITE_BLOCK = 4 << 20
+INT64_MAX = 2**63 - 1
 TUS_HEADERS = {"Tus-Resumable": TUS_VERSION}
 
 router = APIRouter(prefix="/api/v1/uploads", tags=["uploads"])
@@ -104,7 +105,7 @@ def options(ctx: ServerContext = Depends(get_context)) -> Response:
 
 @router.post("", status_code=201, summary="create an upload (tus creation)")
 def create_upload(
-    upload_length: int = Header(..., ge=0, description="total bytes"),
+    upload_length: int = Header(..., ge=0, le=INT64_MAX, description="total bytes"),
     upload_metadata: str | None = Header(
         None, description="base64 pairs: session_id, filename, optional sha256"
     ),
@@ -236,7 +237,7 @@ def delete_upload(
 async def patch_upload(
     upload_id: str,
     request: Request,
-    upload_offset: int = Header(..., ge=0),
+    upload_offset: int = Header(..., ge=0, le=INT64_MAX),
     content_type: str | None = Header(None),
     upload_checksum: str | None = Header(None, description="<algorithm> <base64 digest>"),
     tus_resumable: str | None = Header(None),
