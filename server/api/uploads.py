@@ -58,6 +58,9 @@ INT64_MAX = 2**63 - 1
 TUS_HEADERS = {"Tus-Resumable": TUS_VERSION}
 
 router = APIRouter(prefix="/api/v1/uploads", tags=["uploads"])
+TUS_RESUMABLE = Header(
+    None, description="the tus version; others get 412", json_schema_extra={"enum": [TUS_VERSION]}
+)
 
 
 @dataclass
@@ -109,7 +112,7 @@ def create_upload(
     upload_metadata: str | None = Header(
         None, description="base64 pairs: session_id, filename, optional sha256"
     ),
-    tus_resumable: str | None = Header(None),
+    tus_resumable: str | None = TUS_RESUMABLE,
     principal: Principal = Depends(authenticate),
     ctx: ServerContext = Depends(get_context),
 ) -> Response:
@@ -209,7 +212,7 @@ def head_upload(
 @router.delete("/{upload_id}", status_code=204, summary="terminate an upload")
 def delete_upload(
     upload_id: str,
-    tus_resumable: str | None = Header(None),
+    tus_resumable: str | None = TUS_RESUMABLE,
     principal: Principal = Depends(authenticate),
     ctx: ServerContext = Depends(get_context),
 ) -> Response:
@@ -240,7 +243,7 @@ async def patch_upload(
     upload_offset: int = Header(..., ge=0, le=INT64_MAX),
     content_type: str | None = Header(None),
     upload_checksum: str | None = Header(None, description="<algorithm> <base64 digest>"),
-    tus_resumable: str | None = Header(None),
+    tus_resumable: str | None = TUS_RESUMABLE,
     principal: Principal = Depends(authenticate),
     ctx: ServerContext = Depends(get_context),
 ) -> Response:
