@@ -60,7 +60,7 @@ class SyntheticOptions:
     seed: int = 0
     quality: int = 85
     max_frames: int | None = None
-    buffers: int = 4
+    buffers: int = 8  # like the V4L2 source: 267 ms of slack at 30 fps
     plug: Plug | None = None
     marker_px: int = 400
     variants: int = 30  # distinct pre-encoded frames

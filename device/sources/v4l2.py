@@ -38,7 +38,7 @@ class V4L2Source(Source):
         clock: SessionClock,
         *,
         exposure_us: int | None = None,
-        buffers: int = 4,
+        buffers: int = 8,  # 267 ms of slack at 30 fps before the driver drops frames
         device_class: type | None = None,  # linuxpy's Device and VideoCapture unless given
         capture_class: type | None = None,
     ) -> None:

@@ -131,7 +131,7 @@ def test_mjpeg_passes_through_with_kernel_time_and_sequence(stable_path):
         "open",
         "set_format(640x480 MJPG)",
         "set_fps(30)",
-        "VideoCapture(size=4)",
+        "VideoCapture(size=8)",
         "close",
     ]
     assert [f.jpeg for f in frames] == jpegs[:3]  # bytes untouched
