@@ -114,7 +114,7 @@ def decode_only_fps(clip: Path) -> float:
 def detect_fps(clip: Path) -> tuple[float, float]:
     chapters = probe_chapters([clip])
     t0 = time.perf_counter()
-    ids = detect_gopro(chapters)
+    ids = detect_gopro(chapters, scan=False)  # every frame: the throughput of detection
     return len(ids.ids) / (time.perf_counter() - t0), ids.detected / len(ids.ids)
 
 

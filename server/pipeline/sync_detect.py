@@ -3,8 +3,9 @@
 A frame gets the id of the one `DICT_4X4_1000` marker (100-999) it shows, or -1 when it
 shows none or more than one (a frame taken mid-change can show a blend that reads as
 either id, neither, or both; the aligner's brackets are sound for each case). GoPro
-frames are detected on a downscaled luma plane (ids need no sub-pixel corners) in a
-worker thread while the decoder runs, so detection keeps up with decode.
+frames are detected on a downscaled luma plane (ids need no sub-pixel corners) in worker
+threads while the decoder runs, so detection keeps up with decode; a keyframe scan first
+finds the sync phases so that only they are decoded densely.
 """
 
 from __future__ import annotations
@@ -80,8 +81,8 @@ def detect_sync_camera(raw_dir: Path, topic: str) -> FrameIds:
     return FrameIds(np.asarray(times, np.int64)[order], np.asarray(ids, np.int32)[order])
 
 
-def detect_gopro(chapters: list[Chapter], width: int = DETECT_WIDTH, workers: int = 2) -> FrameIds:
-    """Ids in every GoPro frame; detection overlaps decoding in `workers` threads."""
+def _detect_frames(frames, width: int, workers: int) -> FrameIds:
+    """Ids of the given GrayFrames; detection overlaps decoding in `workers` threads."""
     local = threading.local()
 
     def work(gray: np.ndarray) -> int:
@@ -93,10 +94,40 @@ def detect_gopro(chapters: list[Chapter], width: int = DETECT_WIDTH, workers: in
     ids: list[int] = []
     pending: deque = deque()
     with ThreadPoolExecutor(workers) as pool:
-        for frame in iter_gray_frames(chapters):
+        for frame in frames:
             while len(pending) >= 2 * workers:
                 ids.append(pending.popleft().result())
             pending.append(pool.submit(work, frame.gray))
             times.append(frame.time_s)
         ids.extend(f.result() for f in pending)
     return FrameIds(np.asarray(times, np.float64), np.asarray(ids, np.int32))
+
+
+def marker_spans(keys: FrameIds) -> list[tuple[float, float]]:
+    """Video-time spans to decode densely: around every keyframe that shows a marker,
+    from the keyframe before it to the keyframe after it, merged."""
+    t = keys.times
+    spans: list[tuple[float, float]] = []
+    for k in np.flatnonzero(keys.ids != NO_ID):
+        a = t[k - 1] if k > 0 else t[k]
+        b = t[k + 1] if k + 1 < len(t) else np.inf
+        if spans and a <= spans[-1][1]:
+            spans[-1] = (spans[-1][0], max(spans[-1][1], b))
+        else:
+            spans.append((float(a), float(b)))
+    return spans
+
+
+def detect_gopro(
+    chapters: list[Chapter], width: int = DETECT_WIDTH, workers: int = 2, scan: bool = True
+) -> FrameIds:
+    """Ids in the GoPro frames. With `scan`, the keyframes are decoded first and only the
+    stretches around keyframes that show a marker are decoded densely (the sync phases);
+    frames left out carry no marker information, like missed detections."""
+    if not scan:
+        return _detect_frames(iter_gray_frames(chapters), width, workers)
+    keys = _detect_frames(iter_gray_frames(chapters, keyframes_only=True), width, workers)
+    spans = marker_spans(keys)
+    if not spans:
+        return keys
+    return _detect_frames(iter_gray_frames(chapters, spans=spans), width, workers)

@@ -35,7 +35,6 @@ class Chapter:
 
 @dataclass(frozen=True)
 class GrayFrame:
-    index: int  # frame index across chapters
     time_s: float  # video time across chapters
     gray: np.ndarray
 
@@ -114,21 +113,58 @@ def luma(frame: av.VideoFrame) -> np.ndarray:
     return buf[:, : frame.width]
 
 
-def iter_gray_frames(chapters: list[Chapter], threads: int = 0) -> Iterator[GrayFrame]:
-    """Every frame of every chapter, in order, as luma with its video time."""
-    index = 0
+def iter_gray_frames(
+    chapters: list[Chapter],
+    *,
+    keyframes_only: bool = False,
+    spans: list[tuple[float, float]] | None = None,
+) -> Iterator[GrayFrame]:
+    """Frames of the chapters in order, as luma with their video time.
+
+    `keyframes_only` decodes only the keyframes (a fast scan); `spans` (sorted
+    (start, stop) video times) decodes only the frames in them, seeking to each.
+    """
+    last = -np.inf
     for chapter in chapters:
-        with av.open(str(chapter.path)) as container:
-            stream = container.streams.video[0]
-            stream.thread_type = "AUTO"
-            if threads:
-                stream.codec_context.thread_count = threads
-            tb = stream.time_base or Fraction(1, 1)
-            first_pts = stream.start_time or 0
-            for frame in container.decode(stream):
+        end = chapter.start_s + chapter.duration_s
+        local = None
+        if spans is not None:
+            local = [(a, b) for a, b in spans if b >= chapter.start_s and a <= end]
+            if not local:
+                continue
+        for frame in _decode(chapter, keyframes_only, local):
+            if frame.time_s > last:  # spans whose seeks overlap give no frame twice
+                last = frame.time_s
+                yield frame
+
+
+def _decode(
+    chapter: Chapter, keyframes_only: bool, spans: list[tuple[float, float]] | None
+) -> Iterator[GrayFrame]:
+    with av.open(str(chapter.path)) as container:
+        stream = container.streams.video[0]
+        stream.thread_type = "AUTO"
+        if keyframes_only:
+            stream.codec_context.skip_frame = "NONKEY"
+        tb = stream.time_base or Fraction(1, 1)
+        first_pts = stream.start_time or 0
+
+        def timed(frames) -> Iterator[GrayFrame]:
+            for frame in frames:
                 t = float((frame.pts - first_pts) * tb) if frame.pts is not None else 0.0
-                yield GrayFrame(index, chapter.start_s + t, luma(frame))
-                index += 1
+                yield GrayFrame(chapter.start_s + t, luma(frame))
+
+        if spans is None:
+            yield from timed(container.decode(stream))
+            return
+        for a, b in spans:
+            target = max(0.0, a - chapter.start_s)
+            container.seek(first_pts + int(target / tb), stream=stream, backward=True)
+            for frame in timed(container.decode(stream)):
+                if frame.time_s > b:
+                    break
+                if frame.time_s >= a:
+                    yield frame
 
 
 def frame_times(chapters: list[Chapter]) -> np.ndarray:

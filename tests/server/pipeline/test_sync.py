@@ -9,13 +9,14 @@ import numpy as np
 import pytest
 
 from server.pipeline.sync import SyncError, align, refresh_lock_warnings, run_sync
-from server.pipeline.sync_detect import FrameIds
+from server.pipeline.sync_detect import FrameIds, detect_gopro
 from server.pipeline.synthetic import (
     RefreshedScreen,
     SessionSpec,
     generate_session,
     render_gopro_clip,
 )
+from server.pipeline.video import probe_chapters, session_gopro_files
 
 PI_EXPOSURE = (0.003, 0.003, "test")
 GP_EXPOSURE = (1 / 240, 1 / 240, "test")
@@ -204,3 +205,14 @@ def test_render_gopro_clip_has_the_clock_it_was_given(tmp_path, one_phase):
     t = np.array([0.0, 10.0])
     truth = offset_ns + (1 + 60e-6) * t * 1e9
     assert np.abs(np.asarray(result.session_ns(t)) - truth).max() / 1e6 < MAX_ERROR_MS
+
+
+def test_keyframe_scan_finds_every_marker_frame_dense_decoding_finds(two_phase):
+    chapters = probe_chapters(session_gopro_files(two_phase.session.session_dir / "raw"))
+    dense = detect_gopro(chapters, scan=False)
+    scanned = two_phase.gp  # the fixture's detection used the keyframe scan (the default)
+    assert len(scanned.ids) < len(dense.ids)  # the stretch between the phases was skipped
+    assert np.array_equal(dense.times, np.sort(dense.times))
+    seen = {(round(t, 6), i) for t, i in zip(dense.times, dense.ids, strict=True) if i != -1}
+    found = {(round(t, 6), i) for t, i in zip(scanned.times, scanned.ids, strict=True) if i != -1}
+    assert seen == found and len(seen) > 500
