@@ -29,8 +29,6 @@ from server.storage import DataRoot
 
 log = logging.getLogger(__name__)
 
-ACTIVE = ("queued", "running")
-
 
 class JobError(RuntimeError):
     """A job cannot do its work; the message is shown to the user."""
@@ -44,9 +42,12 @@ class Executor(Protocol):
 
 
 def enqueue(s: Session, kind: str, session_id: str | None, max_attempts: int = 3) -> Job:
-    """Queue a job unless one of that kind is already queued or running for the session."""
+    """Queue a job unless one of that kind is already waiting for the session.
+
+    A running one does not count: it may have started before the change that queues this.
+    """
     existing = s.scalars(
-        select(Job).where(Job.kind == kind, Job.session_id == session_id, Job.state.in_(ACTIVE))
+        select(Job).where(Job.kind == kind, Job.session_id == session_id, Job.state == "queued")
     ).first()
     if existing is not None:
         return existing

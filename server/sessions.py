@@ -54,6 +54,7 @@ class JobView(BaseModel):
     attempts: int
     error: str | None
     created_at: float
+    started_at: float | None
     finished_at: float | None
 
 
@@ -118,6 +119,7 @@ def job_view(j: Job) -> JobView:
         attempts=j.attempts,
         error=j.error,
         created_at=j.created_at,
+        started_at=j.started_at,
         finished_at=j.finished_at,
     )
 

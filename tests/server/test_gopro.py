@@ -79,7 +79,11 @@ def test_gopro_upload_queues_processing_and_is_not_duplicated(server, tmp_path, 
     stored = server.data_root / "sessions" / sid / "raw" / "gopro"
     assert sorted(p.name for p in stored.iterdir()) == ["GOPR0001.MP4", "GP010001.MP4"]
     assert file_sha256(stored / "GOPR0001.MP4") == file_sha256(clip)
-    assert [j["kind"] for j in view["jobs"]].count("process") == 1
+    process_jobs = [j for j in view["jobs"] if j["kind"] == "process"]
+    assert process_jobs  # queued when a GoPro file arrived at a verified session
+    latest_file = max(f["accepted_at"] for f in gopro)
+    # some processing starts (or started) after the last chapter arrived: it sees them all
+    assert any(j["started_at"] is None or j["started_at"] >= latest_file for j in process_jobs)
 
     other = tmp_path / "other.mp4"
     other.write_bytes(clip.read_bytes()[:-1000] + b"\0" * 1000)
