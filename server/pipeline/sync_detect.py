@@ -25,7 +25,8 @@ from shared.mcapio import read_session_images
 from shared.sync_markers import SYNC_ID_MAX, SYNC_ID_MIN
 
 NO_ID = -1
-DETECT_WIDTH = 640  # px: the GoPro frame is downscaled to this width for detection
+DETECT_WIDTH = 480  # px: the GoPro frame is downscaled to this width for detection
+SYNC_CAMERA_WIDTH = 640  # the sync camera (640x480) is detected at full size
 
 
 @dataclass(frozen=True)
@@ -76,7 +77,7 @@ def detect_sync_camera(raw_dir: Path, topic: str) -> FrameIds:
     for frame in read_session_images(raw_dir, topic):
         gray = simplejpeg.decode_jpeg(frame.jpeg, colorspace="GRAY")[:, :, 0]
         times.append(frame.log_time_ns)
-        ids.append(frame_id(detector, downscale(gray)))
+        ids.append(frame_id(detector, downscale(gray, SYNC_CAMERA_WIDTH)))
     order = np.argsort(np.asarray(times, np.int64), kind="stable")
     return FrameIds(np.asarray(times, np.int64)[order], np.asarray(ids, np.int32)[order])
 
