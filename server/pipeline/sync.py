@@ -150,7 +150,8 @@ def run_sync(session_dir: Path) -> SyncResult:
     if len(pi_frames.ids) == 0:
         raise SyncError(f"no sync camera frames ({SYNC_IMAGE}) in the session")
     gp_frames = detect_gopro(chapters)
-    result = align(pi_frames, gp_frames, pi_exposure, gp_exposure)
+    end_s = chapters[-1].start_s + chapters[-1].duration_s
+    result = align(pi_frames, gp_frames, pi_exposure, gp_exposure, end_s)
     result.gopro_files = [p.name for p in paths]
     out = Path(session_dir) / "derived"
     out.mkdir(parents=True, exist_ok=True)
@@ -168,8 +169,13 @@ def align(
     gp_frames: FrameIds,
     pi_exposure: Exposure,
     gp_exposure: Exposure,
+    video_end_s: float | None = None,
 ) -> SyncResult:
-    """The mapping from per-frame ids of both cameras (pure; raises SyncError)."""
+    """The mapping from per-frame ids of both cameras (pure; raises SyncError).
+
+    `video_end_s`: where the GoPro video ends (default: its last frame given), for the
+    uncertainty at the far end.
+    """
     pi_frames = distrust_bad_timestamps(pi_frames)
     ref_ns = int(pi_frames.times[0])
     pi_s = (pi_frames.times - ref_ns).astype(np.float64) * 1e-9
@@ -183,7 +189,7 @@ def align(
     except FitError as exc:
         raise SyncError(f"the sync fit failed: {exc}") from exc
     _check_rejections(n_seen - int(fit.inliers.sum()), n_seen)
-    t_end = float(gp_frames.times[-1]) if len(gp_frames.times) else 0.0
+    t_end = video_end_s if video_end_s is not None else float(gp_frames.times[-1])
     sd_ms = max(fit.posterior.sd_s(t) for t in (0.0, t_end)) * 1e3
     if sd_ms > MAX_UNCERTAINTY_MS:
         raise SyncError(
