@@ -5,7 +5,8 @@ orientation where the camera records it) in the GoPro video's time base, via
 
 The npz holds `t_s` (video seconds across chapters), `accel` (N,3) m/s^2, `gyro` (N,3)
 rad/s (both in telemetry-parser's normalised camera axes), and when present `cori_t_s` and
-`cori_wxyz` (M,4) camera orientation quaternions.
+`cori_wxyz` (M,4) camera orientation quaternions (HERO8 and later record CORI; their
+times are spread over each GPMF payload, see `orientation_samples`).
 """
 
 from __future__ import annotations
@@ -55,8 +56,8 @@ def gopro_shutter_s(path: Path) -> float | None:
     return float(np.median(values)) if values else None
 
 
-def _chapter_imu(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    samples = _parser(path).normalized_imu() or []
+def _chapter_imu(parser: telemetry_parser.Parser) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    samples = parser.normalized_imu() or []
     rows = [s for s in samples if s.get("gyro") is not None and s.get("accl") is not None]
     t = np.asarray([s["timestamp_ms"] for s in rows], np.float64) * 1e-3
     gyro = np.radians(np.asarray([s["gyro"] for s in rows], np.float64).reshape(-1, 3))
@@ -64,30 +65,37 @@ def _chapter_imu(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return t, accel, gyro
 
 
-def _chapter_orientation(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """CORI quaternions (w, x, y, z) with times spread over their GPMF payload's span."""
+def orientation_samples(groups: list[dict], duration_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """CORI quaternions (w, x, y, z), unit length, with times in the chapter.
+
+    telemetry-parser gives one dict per GPMF payload without its time span; payloads are
+    back to back and equally long (about 1 s), so payload i spans
+    [i, i + 1] * duration / payloads and its samples are spread evenly over it.
+    """
+    payloads = [(g.get("CameraOrientation") or {}).get("Data") or [] for g in groups]
+    span = duration_s / max(1, len(groups))
     times, quats = [], []
-    for group in _parser(path).telemetry():
-        cori = next((v for k, v in group.items() if "orientation" in k.lower()), None)
-        data = (cori or {}).get("Data") or []
-        q = [[d.get("w"), d.get("x"), d.get("y"), d.get("z")] for d in data if isinstance(d, dict)]
-        span = (cori or {}).get("TimestampMs"), (cori or {}).get("DurationMs")
-        if q and all(isinstance(x, int | float) for x in span):
-            t0, dur = span
-            times.extend((t0 + dur * np.arange(len(q)) / len(q)) * 1e-3)
-            quats.extend(q)
-    return np.asarray(times, np.float64), np.asarray(quats, np.float64).reshape(-1, 4)
+    for i, data in enumerate(payloads):
+        q = [[d["w"], d["x"], d["y"], d["z"]] for d in data if isinstance(d, dict)]
+        times.extend((i + (np.arange(len(q)) + 0.5) / max(1, len(q))) * span)
+        quats.extend(q)
+    q = np.asarray(quats, np.float64).reshape(-1, 4)
+    norm = np.linalg.norm(q, axis=1, keepdims=True)
+    return np.asarray(times, np.float64), q / np.where(norm > 0, norm, 1)
 
 
-def extract_imu(chapters: list[Chapter]) -> dict[str, np.ndarray]:
-    """Accelerometer, gyroscope (and orientation) of all chapters in video time."""
+def extract_imu(chapters: list[Chapter]) -> tuple[dict[str, np.ndarray], str | None]:
+    """Accelerometer, gyroscope (and orientation) of all chapters in video time; the camera."""
     ts, accels, gyros, cts, cqs = [], [], [], [], []
+    model = None
     for chapter in chapters:
-        t, accel, gyro = _chapter_imu(chapter.path)
+        parser = _parser(chapter.path)
+        model = model or parser.model
+        t, accel, gyro = _chapter_imu(parser)
         ts.append(t + chapter.start_s)
         accels.append(accel)
         gyros.append(gyro)
-        ct, cq = _chapter_orientation(chapter.path)
+        ct, cq = orientation_samples(parser.telemetry(), chapter.duration_s)
         cts.append(ct + chapter.start_s)
         cqs.append(cq)
     out = {
@@ -98,12 +106,12 @@ def extract_imu(chapters: list[Chapter]) -> dict[str, np.ndarray]:
     if sum(len(c) for c in cts):
         out["cori_t_s"] = np.concatenate(cts)
         out["cori_wxyz"] = np.concatenate(cqs)
-    return out
+    return out, model
 
 
 def run_imu(chapters: list[Chapter], derived: Path) -> ImuSummary:
     """Write `gopro_imu.npz` and `gopro_imu.json` under `derived`; raises ImuError."""
-    data = extract_imu(chapters)
+    data, model = extract_imu(chapters)
     t = data["t_s"]
     if len(t) == 0:
         raise ImuError(f"{chapters[0].path.name}: the telemetry holds no IMU samples")
@@ -113,7 +121,7 @@ def run_imu(chapters: list[Chapter], derived: Path) -> ImuSummary:
         rate_hz=(len(t) - 1) / duration if duration > 0 else 0.0,
         duration_s=duration,
         orientation_samples=len(data.get("cori_t_s", ())),
-        camera=_parser(chapters[0].path).model,
+        camera=model,
         chapters=len(chapters),
     )
     buf = io.BytesIO()

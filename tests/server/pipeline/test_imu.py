@@ -7,7 +7,14 @@ import json
 import numpy as np
 import pytest
 
-from server.pipeline.imu import IMU_JSON, IMU_NPZ, ImuError, gopro_shutter_s, run_imu
+from server.pipeline.imu import (
+    IMU_JSON,
+    IMU_NPZ,
+    ImuError,
+    gopro_shutter_s,
+    orientation_samples,
+    run_imu,
+)
 from server.pipeline.video import probe_chapters
 
 
@@ -48,3 +55,20 @@ def test_video_without_telemetry(tmp_path, one_phase):
     with pytest.raises(ImuError, match="telemetry"):
         run_imu(probe_chapters([clip]), tmp_path)
     assert not (tmp_path / IMU_NPZ).exists()
+
+
+def test_camera_orientation_from_cori_groups():
+    """The dict shape telemetry-parser gives for CORI (HERO8+; the HERO5 file has none)."""
+    quats = [{"w": 32767, "x": 0, "y": 0, "z": 0}, {"w": 23170, "x": 23170, "y": 0, "z": 0}]
+    groups = [{"CameraOrientation": {"Data": quats}}, {"CameraOrientation": {"Data": quats}}]
+    t, q = orientation_samples(groups, duration_s=2.0)
+    assert np.allclose(t, [0.25, 0.75, 1.25, 1.75])
+    assert np.allclose(np.linalg.norm(q, axis=1), 1.0)
+    assert np.allclose(q[1], [np.sqrt(0.5), np.sqrt(0.5), 0, 0], atol=1e-4)
+    empty_t, empty_q = orientation_samples([{"Gyroscope": {}}], duration_s=1.0)
+    assert len(empty_t) == 0 and empty_q.shape == (0, 4)
+
+
+def test_hero5_has_no_camera_orientation(hero5, tmp_path):
+    run_imu(probe_chapters([hero5]), tmp_path)
+    assert "cori_wxyz" not in np.load(tmp_path / IMU_NPZ)
