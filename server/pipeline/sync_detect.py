@@ -70,16 +70,57 @@ def downscale(gray: np.ndarray, width: int = DETECT_WIDTH) -> np.ndarray:
     return cv2.resize(gray, (width, round(h * width / w)), interpolation=cv2.INTER_LINEAR)
 
 
-def detect_sync_camera(raw_dir: Path, topic: str) -> FrameIds:
-    """Ids in every frame of the sync camera's topic, in capture-time order."""
-    detector = make_detector()
-    times, ids = [], []
+class _SparseScan:
+    """Detect every `every`-th frame until one shows a marker; then the up to 2 x `every`
+    frames before it (a missed probe may have been a blend at the phase's start) and every
+    frame after, until `every` frames in a row show none."""
+
+    def __init__(self, every: int) -> None:
+        self.every = every
+        self.detector = make_detector()
+        self.buffer: deque[int] = deque(maxlen=2 * every)  # indices of undetected frames
+        self.misses = every  # start sparse
+        self.ids: list[int] = []
+        self.jpegs: dict[int, bytes] = {}
+
+    def _id(self, jpeg: bytes) -> int:
+        gray = simplejpeg.decode_jpeg(jpeg, colorspace="GRAY")[:, :, 0]
+        return frame_id(self.detector, downscale(gray, SYNC_CAMERA_WIDTH))
+
+    def add(self, jpeg: bytes) -> None:
+        i = len(self.ids)
+        dense = self.misses < self.every
+        if not dense and i % self.every:
+            self.ids.append(NO_ID)
+            self.buffer.append(i)
+            self.jpegs[i] = jpeg
+            self._forget()
+            return
+        marker = self._id(jpeg)
+        self.ids.append(marker)
+        self.misses = 0 if marker != NO_ID else self.misses + 1
+        if marker != NO_ID and not dense:
+            for k in self.buffer:  # the frames just before the phase's first probe hit
+                self.ids[k] = self._id(self.jpegs[k])
+        if marker != NO_ID:
+            self.buffer.clear()
+            self.jpegs.clear()
+
+    def _forget(self) -> None:
+        for k in [k for k in self.jpegs if k not in self.buffer]:
+            del self.jpegs[k]
+
+
+def detect_sync_camera(raw_dir: Path, topic: str, scan_every: int = 8) -> FrameIds:
+    """Ids of the sync camera's frames in capture-time order (every frame's time; frames
+    away from the sync phases are probed only every `scan_every`-th and get NO_ID)."""
+    scan = _SparseScan(max(1, scan_every))
+    times = []
     for frame in read_session_images(raw_dir, topic):
-        gray = simplejpeg.decode_jpeg(frame.jpeg, colorspace="GRAY")[:, :, 0]
         times.append(frame.log_time_ns)
-        ids.append(frame_id(detector, downscale(gray, SYNC_CAMERA_WIDTH)))
+        scan.add(frame.jpeg)
     order = np.argsort(np.asarray(times, np.int64), kind="stable")
-    return FrameIds(np.asarray(times, np.int64)[order], np.asarray(ids, np.int32)[order])
+    return FrameIds(np.asarray(times, np.int64)[order], np.asarray(scan.ids, np.int32)[order])
 
 
 def _detect_frames(frames, width: int, workers: int) -> FrameIds:

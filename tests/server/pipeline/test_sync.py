@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from server.pipeline.sync import SyncError, align, refresh_lock_warnings, run_sync
-from server.pipeline.sync_detect import FrameIds, detect_gopro
+from server.pipeline.sync_detect import FrameIds, detect_gopro, detect_sync_camera
 from server.pipeline.synthetic import (
     RefreshedScreen,
     SessionSpec,
@@ -17,6 +17,7 @@ from server.pipeline.synthetic import (
     render_gopro_clip,
 )
 from server.pipeline.video import probe_chapters, session_gopro_files
+from shared.topics import SYNC_IMAGE
 
 PI_EXPOSURE = (0.003, 0.003, "test")
 GP_EXPOSURE = (1 / 240, 1 / 240, "test")
@@ -216,3 +217,12 @@ def test_keyframe_scan_finds_every_marker_frame_dense_decoding_finds(two_phase):
     seen = {(round(t, 6), i) for t, i in zip(dense.times, dense.ids, strict=True) if i != -1}
     found = {(round(t, 6), i) for t, i in zip(scanned.times, scanned.ids, strict=True) if i != -1}
     assert seen == found and len(seen) > 500
+
+
+def test_sparse_scan_of_the_sync_camera_misses_no_marker_frame(two_phase):
+    raw = two_phase.session.session_dir / "raw"
+    dense = detect_sync_camera(raw, SYNC_IMAGE, scan_every=1)
+    scanned = two_phase.pi  # the fixture used the default scan
+    assert np.array_equal(dense.times, scanned.times)
+    assert np.array_equal(dense.ids, scanned.ids)
+    assert (dense.ids != -1).sum() > 400
