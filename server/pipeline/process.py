@@ -12,6 +12,7 @@ ran and its outputs exist (`derived/.stamps.json`):
 
 from __future__ import annotations
 
+import shutil
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -20,7 +21,7 @@ from typing import Literal
 from pydantic import BaseModel, TypeAdapter, ValidationError
 
 from server.pipeline import gripper, stamps
-from server.pipeline.episodes import EPISODES_JSON, EpisodeRecord, run_episodes
+from server.pipeline.episodes import EPISODES_JSON, FRAMES_DIR, EpisodeRecord, run_episodes
 from server.pipeline.imu import IMU_JSON, IMU_NPZ, ImuError, ImuSummary, run_imu
 from server.pipeline.sync import (
     PLAUSIBLE_DRIFT_PPM,
@@ -124,21 +125,25 @@ def process_session(session_dir: Path, progress: Progress | None = None) -> Proc
     """Run every stage for `<data root>/sessions/<id>`; raises ProcessingError to refuse."""
     session_dir = Path(session_dir)
     raw = session_dir / "raw"
+    if not raw.is_dir():
+        raise ProcessingError(f"no raw/ folder in {session_dir}")
+    run = _Runner(session_dir, progress)
     try:
         manifest = read_manifest(raw)
         gopro = session_gopro_files(raw)
         chapters = probe_chapters(gopro)
     except (OSError, ValueError, ValidationError) as exc:
+        _drop_aligned_outputs(run)
         raise ProcessingError(f"cannot read session {session_dir.name}: {exc}") from exc
     if not chapters:
+        _drop_aligned_outputs(run)
         raise ProcessingError("no GoPro video in raw/gopro: nothing to align")
     pi_inputs = [raw / "session.json", *session_segments(raw)]
-    run = _Runner(session_dir, progress)
     run.progress(0.0, "sync: detecting markers")
     try:
         run.stage("sync", pi_inputs + gopro, [SYNC_JSON], lambda: _sync(session_dir))
     except (SyncError, VideoError) as exc:
-        (session_dir / "derived" / SYNC_JSON).unlink(missing_ok=True)
+        _drop_aligned_outputs(run)
         raise ProcessingError(str(exc)) from exc
     sync = read_sync(session_dir)
     run.progress(0.6, "imu: reading GPMF telemetry")
@@ -154,6 +159,16 @@ def process_session(session_dir: Path, progress: Progress | None = None) -> Proc
     _gripper_stage(run, session_dir, chapters, gopro)
     run.progress(1.0, "done")
     return _summary(session_dir, manifest.session_id, run, sync)
+
+
+def _drop_aligned_outputs(run: _Runner) -> None:
+    """Without a mapping, nothing that depends on it may stay behind from an earlier run."""
+    derived = run.dir / "derived"
+    (derived / SYNC_JSON).unlink(missing_ok=True)
+    (derived / EPISODES_JSON).unlink(missing_ok=True)
+    shutil.rmtree(derived / FRAMES_DIR, ignore_errors=True)
+    run.skipped("sync", "no clock mapping")
+    run.skipped("episodes", "no clock mapping")
 
 
 def _sync(session_dir: Path) -> str:

@@ -126,3 +126,20 @@ def test_unreadable_manifest_is_a_processing_error(tmp_path):
     (session_dir / "raw" / "session.json").write_text("{not json")
     with pytest.raises(ProcessingError, match="not valid JSON"):
         process_session(session_dir)
+
+
+def test_a_refused_rerun_leaves_no_stale_alignment(processed, tmp_path):
+    session_dir, _, _ = processed
+    copy = tmp_path / "sessions" / session_dir.name
+    shutil.copytree(session_dir, copy)
+    assert (copy / "derived" / "episodes.json").exists()
+    for clip in (copy / "raw" / "gopro").iterdir():
+        clip.write_bytes(b"not a video")  # the GoPro files changed and are unreadable now
+    with pytest.raises(ProcessingError, match="not a readable video"):
+        process_session(copy)
+    clip = next((copy / "raw" / "gopro").iterdir())
+    assert clip.read_bytes() == b"not a video"  # nothing of the input is touched
+    # what was aligned with the old video is gone: no page shows it as current
+    assert not (copy / "derived" / "sync.json").exists()
+    assert not (copy / "derived" / "episodes.json").exists()
+    assert not (copy / "derived" / "episodes").exists()
