@@ -200,12 +200,14 @@ def width_of(tags: dict[int, np.ndarray], config: GripperConfig) -> tuple[float 
     return None, 0
 
 
-def measure(chapters: list[Chapter], config: GripperConfig) -> tuple[np.ndarray, ...]:
-    """(t_s, raw width m with NaN, fingers seen per frame) over every frame."""
+def measure(
+    chapters: list[Chapter], config: GripperConfig, spans: list[tuple[float, float]] | None = None
+) -> tuple[np.ndarray, ...]:
+    """(t_s, raw width m with NaN, fingers seen per frame) over every frame (in `spans`)."""
     cam = fisheye_for(config.intrinsics, (chapters[0].width, chapters[0].height))
     detector = _detector(config)
     ts, widths, seen = [], [], []
-    for frame in iter_gray_frames(chapters):
+    for frame in iter_gray_frames(chapters, spans=spans):
         width, n = width_of(marker_positions(frame.gray, detector, config, cam), config)
         ts.append(frame.time_s)
         widths.append(np.nan if width is None else width)
@@ -241,9 +243,16 @@ def calibrate(widths: np.ndarray, rng: GripperRange | None) -> np.ndarray:
     return lo + (widths - rng.min_width) * (hi - lo) / (rng.max_width - rng.min_width)
 
 
-def run_gripper(chapters: list[Chapter], config: GripperConfig, derived: Path) -> GripperSummary:
+def run_gripper(
+    chapters: list[Chapter],
+    config: GripperConfig,
+    derived: Path,
+    spans: list[tuple[float, float]] | None = None,
+) -> GripperSummary:
+    """Widths of every GoPro frame, or of the frames in `spans` (video seconds: the
+    episodes), interpolated over the frames without a detection."""
     rng, source = calibration(config)
-    t, raw, seen = measure(chapters, config)
+    t, raw, seen = measure(chapters, config, spans)
     width = calibrate(raw, rng)
     ok = np.isfinite(width)
     interp = np.interp(t, t[ok], width[ok]) if ok.any() else np.full_like(t, np.nan)

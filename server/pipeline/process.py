@@ -197,6 +197,7 @@ def _episodes(session_dir: Path, manifest, sync: SyncResult, chapters) -> str:
 
 
 def _gripper_stage(run: _Runner, session_dir: Path, chapters, gopro: list[Path]) -> None:
+    """Widths over the episodes' GoPro frames (the only frames a dataset uses)."""
     derived = session_dir / "derived"
     try:
         config = gripper.find_config(session_dir)
@@ -204,11 +205,14 @@ def _gripper_stage(run: _Runner, session_dir: Path, chapters, gopro: list[Path])
             raise gripper.GripperError(
                 "no gripper config (raw/gripper/ or <data root>/config/gripper/)"
             )
+        spans = [(e.gopro_start_s, e.gopro_stop_s) for e in _episode_records(derived)]
+        if not spans:
+            raise gripper.GripperError("no episodes to measure")
         run.stage(
             "gripper",
-            gopro + config.files(),
+            gopro + config.files() + [derived / EPISODES_JSON],
             [gripper.WIDTH_NPZ, gripper.WIDTH_JSON],
-            lambda: gripper.describe(gripper.run_gripper(chapters, config, derived)),
+            lambda: gripper.describe(gripper.run_gripper(chapters, config, derived, spans)),
         )
     except gripper.GripperError as exc:
         for name in (gripper.WIDTH_NPZ, gripper.WIDTH_JSON):
@@ -216,26 +220,28 @@ def _gripper_stage(run: _Runner, session_dir: Path, chapters, gopro: list[Path])
         run.skipped("gripper", str(exc))
 
 
+def _episode_records(derived: Path) -> list[EpisodeRecord]:
+    path = derived / EPISODES_JSON
+    if not path.exists():
+        return []
+    return TypeAdapter(list[EpisodeRecord]).validate_json(path.read_bytes())
+
+
 def _summary(session_dir: Path, session_id: str, run: _Runner, sync: SyncResult):
     derived = session_dir / "derived"
-    episodes = []
-    if (derived / EPISODES_JSON).exists():
-        records = TypeAdapter(list[EpisodeRecord]).validate_json(
-            (derived / EPISODES_JSON).read_bytes()
+    episodes = [
+        EpisodeBrief(
+            index=r.index,
+            valid=r.valid,
+            reason=r.reason,
+            gopro_start_s=r.gopro_start_s,
+            gopro_stop_s=r.gopro_stop_s,
+            gopro_frames=0
+            if r.gopro_first_frame is None
+            else r.gopro_last_frame - r.gopro_first_frame + 1,
         )
-        episodes = [
-            EpisodeBrief(
-                index=r.index,
-                valid=r.valid,
-                reason=r.reason,
-                gopro_start_s=r.gopro_start_s,
-                gopro_stop_s=r.gopro_stop_s,
-                gopro_frames=0
-                if r.gopro_first_frame is None
-                else r.gopro_last_frame - r.gopro_first_frame + 1,
-            )
-            for r in records
-        ]
+        for r in _episode_records(derived)
+    ]
     imu = (
         ImuSummary.model_validate_json((derived / IMU_JSON).read_bytes())
         if (derived / IMU_JSON).exists()

@@ -143,3 +143,23 @@ def test_a_refused_rerun_leaves_no_stale_alignment(processed, tmp_path):
     assert not (copy / "derived" / "sync.json").exists()
     assert not (copy / "derived" / "episodes.json").exists()
     assert not (copy / "derived" / "episodes").exists()
+
+
+def test_gripper_stage_measures_the_episode_frames(processed, tmp_path, shared_data):
+    session_dir, _, _ = processed
+    copy = tmp_path / "sessions" / session_dir.name
+    shutil.copytree(session_dir, copy)
+    config = copy / "raw" / "gripper"
+    config.mkdir()
+    shutil.copy(shared_data / "umi" / "aruco_config.yaml", config / "aruco_config.yaml")
+    shutil.copy(
+        shared_data / "umi" / "gopro_intrinsics_2_7k.json", config / "gopro_intrinsics.json"
+    )
+    summary = process_session(copy)
+    assert {r.name: r.status for r in summary.stages}["gripper"] == "ran"
+    # only the episodes' frames are measured; the synthetic clip shows no finger markers
+    assert summary.gripper.frames == sum(e.gopro_frames for e in summary.episodes)
+    assert summary.gripper.detection_rate == 0.0
+    assert "gripper width: detected in 0%" in render_summary_text(summary)
+    again = process_session(copy)
+    assert {r.name: r.status for r in again.stages}["gripper"] == "unchanged"
