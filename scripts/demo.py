@@ -1,7 +1,15 @@
-"""`make demo`, stage 1: record a session from synthetic cameras with scripted presses.
+"""`make demo`: the whole job end to end on the embedded defaults.
 
-Writes `demo-output/` afresh, then says where the session is, what it holds and how to
-open it in Foxglove.
+1. record a session with the real recorder from synthetic cameras and scripted presses
+   (a sync phase, 3 episodes, a sync phase, a long press);
+2. start a local server (SQLite catalog under `demo-output/server`) and upload the session
+   with the device uploader; the server verifies it;
+3. render the synthetic GoPro clip of the same scene (its clock offset and drifting by a
+   known amount) and upload it as the user would from the web page (tus);
+4. wait for the processing job the server queues, and compare the recovered clock mapping
+   with the truth.
+
+Writes `demo-output/` afresh and leaves nothing running.
 """
 
 from __future__ import annotations
@@ -12,22 +20,43 @@ import sys
 import time
 from pathlib import Path
 
+import httpx
 from rich.console import Console
 from rich.table import Table
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from device.synthetic_session import record_synthetic_session  # noqa: E402
+from device.synthetic_session import SyntheticSession, record_synthetic_session  # noqa: E402
+from server.demo_support import UploadDemo, upload_demo  # noqa: E402
+from server.pipeline.process import process_session, render_summary_text  # noqa: E402
+from server.pipeline.synthetic import render_gopro_clip  # noqa: E402
 
 OUT = REPO / "demo-output"
+
+
+# The synthetic GoPro's clock: started 2.5 s before the recorder, running 40 ppm fast.
+GOPRO_LEAD_NS = 2_500_000_000
+GOPRO_DRIFT_PPM = 40.0
 
 
 def main() -> int:
     console = Console()
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     shutil.rmtree(OUT, ignore_errors=True)
-    console.print("[bold]Recording a synthetic session[/bold] (3 cameras, 3 episodes, ~25 s)")
+    session = record(console)
+    demo = upload(console, session)
+    try:
+        gopro = render_gopro(console, session)
+        send_gopro(console, demo, session, gopro)
+        wait_for_processing(console, demo, session)
+    finally:
+        demo.server.stop()
+    return 0
+
+
+def record(console: Console) -> SyntheticSession:
+    console.rule("[bold]1. Record[/bold] (3 synthetic cameras, 3 episodes, ~25 s)")
     t0 = time.monotonic()
     session = record_synthetic_session(
         OUT / "sessions", on_step=lambda step: console.print(f"  {step}")
@@ -65,7 +94,83 @@ def main() -> int:
         f"{first}\n(images on /sync/image, /tactile/left/image, /tactile/right/image; "
         "episode marks on /episode)"
     )
-    return 0
+    return session
+
+
+def upload(console: Console, session: SyntheticSession) -> UploadDemo:
+    console.rule("[bold]2. Upload[/bold] (local server, device token, tus)")
+    demo = upload_demo(OUT / "sessions", OUT / "server", log_path=OUT / "server.log")
+    r = demo.report
+    console.print(
+        f"  server   {demo.server.url}  (data root {OUT / 'server'}, log {OUT / 'server.log'})"
+    )
+    console.print(
+        f"  uploaded {len(r.files_uploaded)} file(s), {r.bytes_sent / 1e6:.1f} MB; verified"
+    )
+    console.print(f"  session  {demo.session_urls[0]}")
+    console.print(f"  sign in with the user token: [bold]{demo.user_token}[/bold]")
+    return demo
+
+
+def render_gopro(console: Console, session: SyntheticSession) -> Path:
+    console.rule("[bold]3. GoPro[/bold] (synthetic clip of the same screen)")
+    m = session.manifest
+    start_ns = int(m.started_at.timestamp() * 1e9)
+    stop_ns = int(m.ended_at.timestamp() * 1e9) if m.ended_at else session.sync_windows_ns[-1][1]
+    out = OUT / "gopro" / "GX010042.MP4"
+    t0 = time.monotonic()
+    render_gopro_clip(
+        session.screen,
+        out,
+        offset_ns=start_ns - GOPRO_LEAD_NS,
+        session_stop_ns=stop_ns + 500_000_000,
+        drift_ppm=GOPRO_DRIFT_PPM,
+    )
+    console.print(
+        f"  {out} ({out.stat().st_size / 1e6:.1f} MB, {time.monotonic() - t0:.0f} s to render): "
+        f"started {GOPRO_LEAD_NS / 1e9:.1f} s before the recorder, clock {GOPRO_DRIFT_PPM:+.0f} ppm"
+    )
+    return out
+
+
+def send_gopro(console: Console, demo: UploadDemo, session: SyntheticSession, path: Path) -> None:
+    from tusclient import client
+
+    tus = client.TusClient(
+        f"{demo.server.url}/api/v1/uploads", headers={"Authorization": f"Bearer {demo.user_token}"}
+    )
+    meta = {"session_id": session.manifest.session_id, "filename": path.name}
+    tus.uploader(str(path), chunk_size=32 << 20, metadata=meta).upload()
+    console.print(f"  uploaded {path.name} to the session (as the web page does, over tus)")
+
+
+def wait_for_processing(console: Console, demo: UploadDemo, session: SyntheticSession) -> None:
+    console.rule("[bold]4. Process[/bold] (the job the server queued: sync, episodes, IMU)")
+    sid = session.manifest.session_id
+    headers = {"Authorization": f"Bearer {demo.user_token}"}
+    deadline = time.monotonic() + 600
+    job: dict = {}
+    while time.monotonic() < deadline:
+        view = httpx.get(f"{demo.server.url}/api/v1/sessions/{sid}", headers=headers).json()
+        job = next((j for j in view["jobs"] if j["kind"] == "process"), {})
+        if job.get("state") in ("done", "failed"):
+            break
+        time.sleep(0.5)
+    if job.get("state") != "done":
+        raise SystemExit(f"demo: processing did not finish: {job.get('message', 'no job')}")
+    # Run the stages once more here: every stage is unchanged, so this only reads the summary.
+    summary = process_session(OUT / "server" / "sessions" / sid)
+    console.print(render_summary_text(summary))
+    start_ns = int(session.manifest.started_at.timestamp() * 1e9)
+    true_offset = start_ns - GOPRO_LEAD_NS
+    console.print(
+        f"\n  truth:     offset {true_offset} ns, drift {GOPRO_DRIFT_PPM:+.2f} ppm"
+        f"\n  recovered: offset {summary.sync.offset_ns} ns, "
+        f"drift {summary.sync.drift_ppm:+.2f} ppm"
+        f"\n  offset error {(summary.sync.offset_ns - true_offset) / 1e6:+.3f} ms"
+    )
+    console.print(f"\nSee it on the web page: {demo.session_urls[0]}")
+    console.print(f"Outputs: {OUT / 'server' / 'sessions' / sid / 'derived'}")
 
 
 if __name__ == "__main__":
