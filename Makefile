@@ -18,12 +18,13 @@ lint: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 
-# Debian's Chromium for the browser tests (the tests skip with a reason if it is missing
-# and CI is not set; .ci/run installs it).
+# Debian's Chromium for the browser tests. Without root or apt the install is skipped with
+# a warning and the browser tests skip with a reason (under CI=true they fail instead).
 browser:
-	@command -v chromium >/dev/null || (apt-get update -qq && apt-get install -y -qq chromium)
+	@command -v chromium >/dev/null || (apt-get update -qq && apt-get install -y -qq chromium) \
+		|| echo "warning: could not install chromium; the browser tests will skip"
 
-test: $(STAMP)
+test: $(STAMP) browser
 	$(BIN)/python -m pytest -q
 
 demo: $(STAMP)

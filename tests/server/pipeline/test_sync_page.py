@@ -3,36 +3,30 @@ Chromium the page shows changing DICT_4X4_1000 markers that OpenCV reads."""
 
 from __future__ import annotations
 
-import os
 import time
-from pathlib import Path
 
 import cv2
+import httpx
 import numpy as np
 import pytest
-from fastapi import FastAPI
-from fastapi.testclient import TestClient
 
+from server.demo_support import start_server
 from server.pipeline.sync_detect import frame_id, make_detector
-from server.web.sync_page import router
-
-CHROMIUM = Path("/usr/bin/chromium")
-ARGS = [
-    "--headless",
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--no-first-run",
-]
 
 
 @pytest.fixture(scope="module")
-def client() -> TestClient:
-    app = FastAPI()
-    app.include_router(router)
-    return TestClient(app)
+def server_url(tmp_path_factory):
+    """The real server (uvicorn on loopback); /sync needs no token."""
+    tmp = tmp_path_factory.mktemp("sync-page")
+    proc = start_server(tmp / "server-data", log_path=tmp / "server.log")
+    yield proc.url
+    proc.stop()
+
+
+@pytest.fixture(scope="module")
+def client(server_url):
+    with httpx.Client(base_url=server_url, timeout=30) as c:
+        yield c
 
 
 def test_page_and_bits(client):
@@ -51,30 +45,10 @@ def test_page_and_bits(client):
     assert client.get("/sync/sync.js").headers["content-type"].startswith("text/javascript")
 
 
-@pytest.fixture(scope="module")
-def browser():
-    if not CHROMIUM.exists():
-        if os.environ.get("CI"):
-            pytest.fail(f"{CHROMIUM} is missing (install Debian's chromium: make browser)")
-        pytest.skip(f"{CHROMIUM} is missing; `make browser` installs Debian's chromium")
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as p:
-        b = p.chromium.launch(executable_path=str(CHROMIUM), args=ARGS, headless=True)
-        yield b
-        b.close()
-
-
 @pytest.mark.browser
-def test_chromium_shows_changing_markers_opencv_reads(browser, client):
-    def serve(route):
-        url = route.request.url.removeprefix("http://vitamin.test")
-        r = client.get(url)
-        route.fulfill(status=r.status_code, body=r.content, headers=dict(r.headers))
-
+def test_chromium_shows_changing_markers_opencv_reads(browser, server_url):
     page = browser.new_page(viewport={"width": 480, "height": 360})
-    page.route("http://vitamin.test/**", serve)
-    page.goto("http://vitamin.test/sync")
+    page.goto(server_url + "/sync")
     page.wait_for_function("document.body.dataset.markerId !== undefined", timeout=60_000)
     detector = make_detector()
     seen: list[int] = []
