@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import sys
+from datetime import UTC, datetime
 from pathlib import Path
 
 import typer
@@ -62,6 +63,35 @@ def token_create(
     except ValueError as exc:
         _fail(str(exc))
     typer.echo(token)
+
+
+@token_app.command("list")
+def token_list(data: Path | None = DataOpt) -> None:
+    """List tokens: id, kind, name, created, revoked (secrets are never stored)."""
+    from server.security import list_tokens
+
+    for t in list_tokens(_catalog(_settings(data))):
+        revoked = f"revoked {_when(t.revoked_at)}" if t.revoked_at else "active"
+        typer.echo(f"{t.id}  {t.kind:<6}  {t.name:<20}  created {_when(t.created_at)}  {revoked}")
+
+
+@token_app.command("revoke")
+def token_revoke(
+    token_id: str = typer.Argument(..., help="the id from `token list` (vtm_<id>_...)"),
+    data: Path | None = DataOpt,
+) -> None:
+    """Revoke a token; requests with it get 401 from then on."""
+    from server.security import revoke_token
+
+    try:
+        info = revoke_token(_catalog(_settings(data)), token_id)
+    except ValueError as exc:
+        _fail(str(exc))
+    typer.echo(f"revoked {info.kind} token {info.id} of {info.name}")
+
+
+def _when(t: float) -> str:
+    return datetime.fromtimestamp(t, tz=UTC).strftime("%Y-%m-%d %H:%M:%SZ")
 
 
 def _catalog(settings: ServerSettings):

@@ -10,10 +10,12 @@ import hashlib
 import hmac
 import re
 import secrets
+import time
 from dataclasses import dataclass
 from typing import Literal
 
 from fastapi import HTTPException, Request
+from pydantic import BaseModel
 
 from server.catalog import Catalog, Token
 from shared.manifest import SAFE_NAME_PATTERN
@@ -51,6 +53,33 @@ def create_token(catalog: Catalog, kind: TokenKind, name: str) -> str:
     with catalog.session() as s:
         s.add(Token(id=token_id, kind=kind, name=name, secret_sha256=_digest(secret)))
     return f"vtm_{token_id}_{secret}"
+
+
+class TokenInfo(BaseModel):
+    """What `token list` shows of a token: never its secret, which is not stored."""
+
+    id: str
+    kind: TokenKind
+    name: str
+    created_at: float
+    revoked_at: float | None
+
+
+def list_tokens(catalog: Catalog) -> list[TokenInfo]:
+    with catalog.session() as s:
+        rows = s.query(Token).order_by(Token.created_at).all()
+        return [TokenInfo.model_validate(row, from_attributes=True) for row in rows]
+
+
+def revoke_token(catalog: Catalog, token_id: str) -> TokenInfo:
+    """Revoke by id (the part after `vtm_`); takes effect on the next request."""
+    with catalog.session() as s:
+        row = s.get(Token, token_id)
+        if row is None:
+            raise ValueError(f"no token with id {token_id!r} (`token list` shows them)")
+        if row.revoked_at is None:
+            row.revoked_at = time.time()
+        return TokenInfo.model_validate(row, from_attributes=True)
 
 
 def verify_token(catalog: Catalog, token: str) -> Principal | None:

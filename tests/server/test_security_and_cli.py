@@ -97,3 +97,26 @@ def test_cli_sync_video(tmp_path):
         assert sum(1 for _ in c.decode(video=0)) == 30
     r = _cli("sync-video", str(out), "--width", "33")
     assert r.returncode == 1 and "size" in r.stderr
+
+
+def test_cli_revoked_token_is_refused_by_the_running_server(server, tmp_path):
+    with server.client(server.other_token) as c:
+        assert c.get("/api/v1/whoami").status_code == 200
+    token_id = server.other_token.split("_")[1]
+    listed = _cli("token", "list", data=server.proc.data_root)
+    assert listed.returncode == 0, listed.stderr
+    line = next(ln for ln in listed.stdout.splitlines() if ln.startswith(token_id))
+    assert "pi-other" in line and "active" in line
+    assert server.other_token.rsplit("_", 1)[1] not in listed.stdout  # no secret shown
+
+    r = _cli("token", "revoke", token_id, data=server.proc.data_root)
+    assert r.returncode == 0 and "revoked device token" in r.stdout, r.stderr
+    with server.client(server.other_token) as c:
+        r = c.get("/api/v1/whoami")
+        assert r.status_code == 401 and "revoked" in r.json()["detail"]
+    with server.client(server.device_token) as c:  # other tokens keep working
+        assert c.get("/api/v1/whoami").status_code == 200
+    listed = _cli("token", "list", data=server.proc.data_root).stdout
+    assert "revoked 20" in next(ln for ln in listed.splitlines() if ln.startswith(token_id))
+    r = _cli("token", "revoke", "0123456789abcdef", data=server.proc.data_root)
+    assert r.returncode == 1 and "no token" in r.stderr
