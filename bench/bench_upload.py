@@ -1,13 +1,15 @@
 """Upload throughput over loopback: the device uploader (tuspy) to a real server process,
 1 GB in all, next to a plain local copy of the same bytes in the same run (the limit).
 
-Prints MB/s of both, their ratio (goal >= 0.5) and the server's CPU seconds per MB.
+Prints MB/s of both, their ratio (goal >= 0.5) and the CPU time per MB of the server
+process and of the client (this process: tuspy and requests), user and system apart.
 """
 
 from __future__ import annotations
 
 import hashlib
 import os
+import resource
 import shutil
 import tempfile
 import time
@@ -66,24 +68,40 @@ def _copy_seconds(files: list[Path], dst: Path, hash_too: bool = False) -> float
     return time.perf_counter() - t0
 
 
+def _sha256_mb_s() -> float:
+    block = os.urandom(64 << 20)
+    sha, t0 = hashlib.sha256(), time.perf_counter()
+    for _ in range(4):
+        sha.update(block)
+    return 4 * len(block) / 1e6 / (time.perf_counter() - t0)
+
+
 def _upload(work: Path, session_dir: Path, label: str, checksum: bool, total_mb: float) -> dict:
     root = work / f"server-{label}"
     token = mint_token(root, "device", "pi-test")
     srv = start_server(root, log_path=work / f"server-{label}.log")
     try:
         proc = psutil.Process(srv.process.pid)
-        cpu0 = sum(proc.cpu_times()[:2])
         pi = work / f"pi-{label}"
         shutil.copytree(session_dir.parent, pi)  # fresh uploader state per run
+        server0, client0 = proc.cpu_times(), resource.getrusage(resource.RUSAGE_SELF)
         t0 = time.perf_counter()
         report = _upload_all(pi, srv.url, token, checksum)
         seconds = time.perf_counter() - t0
-        cpu = sum(proc.cpu_times()[:2]) - cpu0
+        server1, client1 = proc.cpu_times(), resource.getrusage(resource.RUSAGE_SELF)
     finally:
         srv.stop()
     if report.errors:
         raise RuntimeError(f"upload failed: {report.errors}")
-    return {"seconds": seconds, "mb_s": total_mb / seconds, "cpu_s_per_mb": cpu / total_mb}
+    ms_per_mb = 1000 / total_mb
+    return {
+        "seconds": seconds,
+        "mb_s": total_mb / seconds,
+        "server_user": (server1.user - server0.user) * ms_per_mb,
+        "server_sys": (server1.system - server0.system) * ms_per_mb,
+        "client_user": (client1.ru_utime - client0.ru_utime) * ms_per_mb,
+        "client_sys": (client1.ru_stime - client0.ru_stime) * ms_per_mb,
+    }
 
 
 def _upload_all(pi: Path, url: str, token: str, checksum: bool):
@@ -113,12 +131,16 @@ def main() -> None:
         hashed_s = _copy_seconds(files, work / "copy-hashed", hash_too=True)
         print(f"for reference: copy + SHA-256            {total_mb / hashed_s:8.0f} MB/s  "
               f"(ratio to the limit {copy_s / hashed_s:.2f})")  # fmt: skip
+        print(f"for reference: SHA-256 alone, in memory   {_sha256_mb_s():8.0f} MB/s")
         for label, checksum in (("sha1-per-chunk", True), ("no-chunk-checksum", False)):
             r = _upload(work, session_dir, label, checksum, total_mb)
             print(
                 f"tus upload, {label:18}  {r['mb_s']:8.0f} MB/s  ({r['seconds']:.2f} s)  "
-                f"ratio {r['mb_s'] / copy_mb_s:.2f}  "
-                f"server CPU {1000 * r['cpu_s_per_mb']:.2f} ms/MB"
+                f"ratio {r['mb_s'] / copy_mb_s:.2f}  CPU ms/MB: "
+                f"server {r['server_user'] + r['server_sys']:.2f} "
+                f"(user {r['server_user']:.2f}, sys {r['server_sys']:.2f}), "
+                f"client {r['client_user'] + r['client_sys']:.2f} "
+                f"(user {r['client_user']:.2f}, sys {r['client_sys']:.2f})"
             )
 
 
