@@ -30,7 +30,7 @@ sys.path.insert(0, str(REPO))
 from device.synthetic_session import SyntheticSession, record_synthetic_session  # noqa: E402
 from server.demo_support import UploadDemo, upload_demo  # noqa: E402
 from server.pipeline.process import process_session, render_summary_text  # noqa: E402
-from server.pipeline.synthetic import render_gopro_clip  # noqa: E402
+from server.pipeline.synthetic import GoproClock, render_gopro_clip  # noqa: E402
 
 OUT = REPO / "demo-output"
 
@@ -112,11 +112,16 @@ def upload(console: Console, session: SyntheticSession) -> UploadDemo:
     return demo
 
 
+def session_stop_ns(session: SyntheticSession) -> int:
+    m = session.manifest
+    return int(m.ended_at.timestamp() * 1e9) if m.ended_at else session.sync_windows_ns[-1][1]
+
+
 def render_gopro(console: Console, session: SyntheticSession) -> Path:
     console.rule("[bold]3. GoPro[/bold] (synthetic clip of the same screen)")
     m = session.manifest
     start_ns = int(m.started_at.timestamp() * 1e9)
-    stop_ns = int(m.ended_at.timestamp() * 1e9) if m.ended_at else session.sync_windows_ns[-1][1]
+    stop_ns = session_stop_ns(session)
     out = OUT / "gopro" / "GX010042.MP4"
     t0 = time.monotonic()
     render_gopro_clip(
@@ -161,16 +166,27 @@ def wait_for_processing(console: Console, demo: UploadDemo, session: SyntheticSe
     # Run the stages once more here: every stage is unchanged, so this only reads the summary.
     summary = process_session(OUT / "server" / "sessions" / sid)
     console.print(render_summary_text(summary))
-    start_ns = int(session.manifest.started_at.timestamp() * 1e9)
-    true_offset = start_ns - GOPRO_LEAD_NS
-    console.print(
-        f"\n  truth:     offset {true_offset} ns, drift {GOPRO_DRIFT_PPM:+.2f} ppm"
-        f"\n  recovered: offset {summary.sync.offset_ns} ns, "
-        f"drift {summary.sync.drift_ppm:+.2f} ppm"
-        f"\n  offset error {(summary.sync.offset_ns - true_offset) / 1e6:+.3f} ms"
-    )
+    compare_with_truth(console, session, summary.sync)
     console.print(f"\nSee it on the web page: {demo.session_urls[0]}")
     console.print(f"Outputs: {OUT / 'server' / 'sessions' / sid / 'derived'}")
+
+
+def compare_with_truth(console: Console, session: SyntheticSession, sync) -> None:
+    """The alignment error at the clip's first and last frames (it is linear in between)."""
+    m = session.manifest
+    truth = GoproClock(int(m.started_at.timestamp() * 1e9) - GOPRO_LEAD_NS, GOPRO_DRIFT_PPM)
+    last_s = (session_stop_ns(session) - truth.offset_ns) / truth.scale / 1e9
+    errors_ms = [
+        (sync.offset_ns + sync.scale * t * 1e9 - truth.session_ns(t)) / 1e6 for t in (0, last_s)
+    ]
+    console.print(
+        f"\n  truth:     GoPro started at {truth.offset_ns} ns, clock {GOPRO_DRIFT_PPM:+.1f} ppm"
+        f"\n  recovered: GoPro started at {sync.offset_ns} ns, clock {sync.drift_ppm:+.1f} ppm"
+        f"\n  alignment error over the whole clip: at most {max(map(abs, errors_ms)):.2f} ms"
+        f" (fit's own sd {sync.uncertainty_ms:.2f} ms)"
+        "\n  (a 20 s demo pins the drift only loosely; sessions of minutes pin it to a few ppm,"
+        " see docs/benchmarks.md)"
+    )
 
 
 if __name__ == "__main__":
