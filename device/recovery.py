@@ -3,7 +3,10 @@
 Each segment cut short is salvaged (every complete chunk, then a valid summary; the
 original kept as `.damaged`), the manifest gets the segments' SHA-256 and sizes, the
 frame counts found on disk, an end time (the last message), and `end_reason:
-"recovered"`; an episode left open is closed at that time.
+"recovered"`. An episode the manifest shows open is closed: at its stop event where the
+MCAP has one (the crash came before the manifest caught up), else at the end time, with a
+stop event written into a closing segment of its own (an MCAP file cannot be appended to)
+so the MCAP and the manifest tell the same story.
 """
 
 from __future__ import annotations
@@ -19,9 +22,17 @@ from shared.manifest import (
     SegmentInfo,
     SessionManifest,
     read_manifest,
+    segment_name,
     write_manifest,
 )
-from shared.mcapio import file_sha256, repair_segment, scan_segment, session_segments
+from shared.mcapio import (
+    SegmentWriter,
+    file_sha256,
+    read_episode_events,
+    repair_segment,
+    scan_segment,
+    session_segments,
+)
 
 log = logging.getLogger("vitamin.recovery")
 
@@ -53,9 +64,10 @@ def recover_session(session_dir: Path) -> RecoveryReport:
     """Repair and close one session; raises SegmentError for a file that is not MCAP."""
     session_dir = Path(session_dir)
     manifest = read_manifest(session_dir)
-    repaired, infos, counts = [], [], {}
+    repaired, counts = [], {}
     end_ns = ns_from_datetime(manifest.started_at)
-    for path in session_segments(session_dir):
+    segments = session_segments(session_dir)
+    for path in segments:
         if repair_segment(path) is not None:
             repaired.append(path.name)
         stats, _ = scan_segment(path)
@@ -63,11 +75,14 @@ def recover_session(session_dir: Path) -> RecoveryReport:
             counts[topic] = counts.get(topic, 0) + n
         if stats.last_ns is not None:
             end_ns = max(end_ns, stats.last_ns)
-        infos.append(
-            SegmentInfo(file=path.name, sha256=file_sha256(path), bytes=path.stat().st_size)
-        )
     if manifest.ended_at is None:
-        _close(manifest, end_ns)
+        closing = _close(session_dir, manifest, segments, end_ns)
+        if closing is not None:
+            segments.append(closing)
+    infos = [
+        SegmentInfo(file=path.name, sha256=file_sha256(path), bytes=path.stat().st_size)
+        for path in segments
+    ]
     manifest.segments = infos
     for stream in manifest.streams:
         stream.frames = counts.get(stream.topic, 0)
@@ -82,9 +97,17 @@ def recover_session(session_dir: Path) -> RecoveryReport:
     )
 
 
-def _close(manifest: SessionManifest, end_ns: int) -> None:
-    for episode in manifest.episodes:
-        if episode.stop_ns is None:
+def _close(
+    session_dir: Path, manifest: SessionManifest, segments: list[Path], end_ns: int
+) -> Path | None:
+    """Close what the crash left open; returns the closing segment if one was written."""
+    open_episodes = [e for e in manifest.episodes if e.stop_ns is None]
+    stops = _stop_events(segments) if open_episodes else {}
+    missing = [e.index for e in open_episodes if e.index not in stops]
+    for episode in open_episodes:
+        if episode.index in stops:
+            episode.stop_ns = stops[episode.index]
+        else:
             episode.stop_ns = max(end_ns, episode.start_ns)
             episode.stopped_by = "recovery"  # extra field: the stop press was never made
     for gap in manifest.gaps:
@@ -92,6 +115,26 @@ def _close(manifest: SessionManifest, end_ns: int) -> None:
             gap.stop_ns = max(end_ns, gap.start_ns)
     manifest.ended_at = datetime_from_ns(end_ns)
     manifest.end_reason = "recovered"
+    if not missing:
+        return None
+    last = int(segments[-1].stem.rsplit("_", 1)[1]) if segments else -1
+    closing = session_dir / segment_name(last + 1)
+    writer = SegmentWriter(closing)
+    for index in missing:
+        writer.write_episode_event(index, "stop", end_ns)
+    writer.close()
+    log.info("%s: stop of episode(s) %s written to %s", manifest.session_id, missing, closing.name)
+    return closing
+
+
+def _stop_events(segments: list[Path]) -> dict[int, int]:
+    """Episode index -> time of its stop event, over the session's segments."""
+    return {
+        e.episode: e.log_time_ns
+        for path in segments
+        for e in read_episode_events(path)
+        if e.event == "stop"
+    }
 
 
 def recover_all(data_dir: Path) -> list[RecoveryReport]:

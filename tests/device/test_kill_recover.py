@@ -15,7 +15,7 @@ from pathlib import Path
 
 from shared import topics
 from shared.manifest import read_manifest
-from shared.mcapio import file_sha256, is_complete, read_session_images
+from shared.mcapio import file_sha256, is_complete, read_episode_events, read_session_images
 
 FPS = 30
 PERIOD_NS = 1e9 / FPS
@@ -103,6 +103,11 @@ def test_sigkill_mid_episode_then_recover(tmp_path, wait_for):
     manifest = read_manifest(session_dir)
     assert manifest.ended_at is not None and manifest.end_reason == "recovered"
     assert manifest.episodes[0].stop_ns is not None  # the open episode is closed
+    stops = [
+        e for seg in manifest.segments for e in read_episode_events(session_dir / seg.file)
+        if e.event == "stop"
+    ]  # fmt: skip
+    assert [(e.episode, e.log_time_ns) for e in stops] == [(0, manifest.episodes[0].stop_ns)]
     assert manifest.segments and all(is_complete(session_dir / s.file) for s in manifest.segments)
     for seg in manifest.segments:
         assert file_sha256(session_dir / seg.file) == seg.sha256

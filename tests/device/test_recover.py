@@ -20,7 +20,14 @@ from shared.manifest import (
     read_manifest,
     write_manifest,
 )
-from shared.mcapio import SegmentWriter, is_complete, read_images
+from shared.mcapio import (
+    SegmentWriter,
+    file_sha256,
+    is_complete,
+    read_episode_events,
+    read_images,
+    session_segments,
+)
 
 runner = CliRunner()
 
@@ -111,6 +118,34 @@ def test_recover_repairs_a_truncated_session(tmp_path):
     assert len(frames) == 60 and manifest.streams[0].frames == 60  # every flushed chunk
     assert manifest.episodes[0].stop_ns == frames[-1].log_time_ns
     assert manifest.segments[0].bytes == (session / "segment_0000.mcap").stat().st_size
+    # the open episode's stop, in a closing segment: MCAP and manifest agree
+    assert [s.file for s in manifest.segments] == ["segment_0000.mcap", "segment_0001.mcap"]
+    assert [(e.episode, e.event, e.log_time_ns) for e in _episode_events(session)] == [
+        (0, "start", t0 + 10 * 33_333_333),
+        (0, "stop", frames[-1].log_time_ns),
+    ]
+    closing = manifest.segments[1]
+    assert closing.sha256 == file_sha256(session / closing.file)
+    assert manifest.episodes[0].model_extra["stopped_by"] == "recovery"
+
+
+def test_recover_takes_a_stop_the_mcap_has_and_the_manifest_missed(tmp_path):
+    session, t0 = _open_session(tmp_path)
+    writer = SegmentWriter(session / "segment_0001.mcap")
+    writer.write_episode_event(0, "stop", t0 + 59 * 33_333_333)
+    writer.flush()
+    writer._file.close()  # cut before its footer  # noqa: SLF001
+    result = runner.invoke(app, ["recover", str(session)])
+    assert result.exit_code == 0, result.stderr
+    manifest = read_manifest(session)
+    assert manifest.episodes[0].stop_ns == t0 + 59 * 33_333_333
+    assert "stopped_by" not in (manifest.episodes[0].model_extra or {})
+    assert [s.file for s in manifest.segments] == ["segment_0000.mcap", "segment_0001.mcap"]
+    assert [e.event for e in _episode_events(session)] == ["start", "stop"]  # no second stop
+
+
+def _episode_events(session: Path) -> list:
+    return [e for path in session_segments(session) for e in read_episode_events(path)]
 
 
 def test_recorder_recovers_unfinished_sessions_at_start(tmp_path, make_config):
@@ -130,6 +165,10 @@ def test_recover_a_session_killed_right_after_a_new_segment(tmp_path):
     assert result.exit_code == 0, result.stderr
     manifest = read_manifest(session)
     assert manifest.end_reason == "recovered" and manifest.streams[0].frames == 60
-    assert [s.file for s in manifest.segments] == ["segment_0000.mcap", "segment_0001.mcap"]
+    assert [s.file for s in manifest.segments] == [
+        "segment_0000.mcap",
+        "segment_0001.mcap",
+        "segment_0002.mcap",  # the closing segment with the open episode's stop
+    ]
     assert is_complete(session / "segment_0001.mcap")
     assert (session / "segment_0001.mcap.damaged").exists()
