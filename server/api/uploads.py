@@ -308,6 +308,13 @@ class _Sink:
             if self.chunk_hash is not None:
                 self.chunk_hash.update(data)
             self.pos += len(data)
+        self.f.flush()
+        # Start writeback now and drop what is already on disk from the page cache: the
+        # fsync at the end of the PATCH then finds little left to do, and a GB-sized upload
+        # does not fill the cache (that cost 3.4 ms/MB of system time; now ~1, see
+        # docs/benchmarks.md). The bytes stay durable only after the fsync.
+        if hasattr(os, "posix_fadvise"):  # not on macOS
+            os.posix_fadvise(self.f.fileno(), 0, 0, os.POSIX_FADV_DONTNEED)
 
     def commit(self) -> None:
         self.f.flush()
