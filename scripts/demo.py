@@ -15,12 +15,14 @@ Writes `demo-output/` afresh and leaves nothing running.
 from __future__ import annotations
 
 import logging
+import math
 import shutil
 import sys
 import time
 from pathlib import Path
 
 import httpx
+import numpy as np
 from rich.console import Console
 from rich.table import Table
 
@@ -29,8 +31,14 @@ sys.path.insert(0, str(REPO))
 
 from device.synthetic_session import SyntheticSession, record_synthetic_session  # noqa: E402
 from server.demo_support import UploadDemo, upload_demo  # noqa: E402
+from server.pipeline.gripper import WIDTH_NPZ as GRIPPER_WIDTH_NPZ  # noqa: E402
 from server.pipeline.process import process_session, render_summary_text  # noqa: E402
-from server.pipeline.synthetic import GoproClock, render_gopro_clip  # noqa: E402
+from server.pipeline.synthetic import (  # noqa: E402
+    GoproClock,
+    finger_scene,
+    render_gopro_clip,
+    write_gripper_config,
+)
 
 OUT = REPO / "demo-output"
 
@@ -38,6 +46,8 @@ OUT = REPO / "demo-output"
 # The synthetic GoPro's clock: started 2.5 s before the recorder, running 40 ppm fast.
 GOPRO_LEAD_NS = 2_500_000_000
 GOPRO_DRIFT_PPM = 40.0
+GOPRO_SIZE = (960, 720)
+GRIPPER_CONFIG = OUT / "server" / "config" / "gripper"
 
 
 def main() -> int:
@@ -112,6 +122,16 @@ def upload(console: Console, session: SyntheticSession) -> UploadDemo:
     return demo
 
 
+def true_width_m(session: SyntheticSession, t_ns: int) -> float:
+    """The gripper in the synthetic clip: open, and closing to 3 cm mid-episode."""
+    for e in session.manifest.episodes:
+        if e.stop_ns is not None and e.start_ns <= t_ns < e.stop_ns:
+            return 0.075 - 0.045 * math.sin(
+                math.pi * (t_ns - e.start_ns) / (e.stop_ns - e.start_ns)
+            )
+    return 0.075
+
+
 def session_stop_ns(session: SyntheticSession) -> int:
     m = session.manifest
     return int(m.ended_at.timestamp() * 1e9) if m.ended_at else session.sync_windows_ns[-1][1]
@@ -124,12 +144,17 @@ def render_gopro(console: Console, session: SyntheticSession) -> Path:
     stop_ns = session_stop_ns(session)
     out = OUT / "gopro" / "GX010042.MP4"
     t0 = time.monotonic()
+    # The data root's gripper config (UMI's file formats), the camera it describes, and the
+    # fingers closing and opening in every episode, seen by the GoPro between the phases.
+    fisheye = write_gripper_config(GRIPPER_CONFIG, GOPRO_SIZE, range_m=(0.02, 0.08))
     render_gopro_clip(
         session.screen,
         out,
         offset_ns=start_ns - GOPRO_LEAD_NS,
         session_stop_ns=stop_ns + 500_000_000,
         drift_ppm=GOPRO_DRIFT_PPM,
+        size=GOPRO_SIZE,
+        scene=finger_scene(fisheye, lambda t_ns: true_width_m(session, t_ns)),
     )
     console.print(
         f"  {out} ({out.stat().st_size / 1e6:.1f} MB, {time.monotonic() - t0:.0f} s to render): "
@@ -150,7 +175,9 @@ def send_gopro(console: Console, demo: UploadDemo, session: SyntheticSession, pa
 
 
 def wait_for_processing(console: Console, demo: UploadDemo, session: SyntheticSession) -> None:
-    console.rule("[bold]4. Process[/bold] (the job the server queued: sync, episodes, IMU)")
+    console.rule(
+        "[bold]4. Process[/bold] (the job the server queued: sync, episodes, IMU, gripper)"
+    )
     sid = session.manifest.session_id
     headers = {"Authorization": f"Bearer {demo.user_token}"}
     deadline = time.monotonic() + 600
@@ -166,12 +193,13 @@ def wait_for_processing(console: Console, demo: UploadDemo, session: SyntheticSe
     # Run the stages once more here: every stage is unchanged, so this only reads the summary.
     summary = process_session(OUT / "server" / "sessions" / sid)
     console.print(render_summary_text(summary))
-    compare_with_truth(console, session, summary.sync)
+    truth = compare_with_truth(console, session, summary.sync)
+    compare_widths(console, session, truth, OUT / "server" / "sessions" / sid / "derived")
     console.print(f"\nSee it on the web page: {demo.session_urls[0]}")
     console.print(f"Outputs: {OUT / 'server' / 'sessions' / sid / 'derived'}")
 
 
-def compare_with_truth(console: Console, session: SyntheticSession, sync) -> None:
+def compare_with_truth(console: Console, session: SyntheticSession, sync) -> GoproClock:
     """The alignment error at the clip's first and last frames (it is linear in between)."""
     m = session.manifest
     truth = GoproClock(int(m.started_at.timestamp() * 1e9) - GOPRO_LEAD_NS, GOPRO_DRIFT_PPM)
@@ -186,6 +214,25 @@ def compare_with_truth(console: Console, session: SyntheticSession, sync) -> Non
         f" (fit's own sd {sync.uncertainty_ms:.2f} ms)"
         "\n  (a 20 s demo pins the drift only loosely; sessions of minutes pin it to a few ppm,"
         " see docs/benchmarks.md)"
+    )
+    return truth
+
+
+def compare_widths(
+    console: Console, session: SyntheticSession, truth: GoproClock, derived: Path
+) -> None:
+    """The measured gripper width of the episodes' GoPro frames against the rendered one."""
+    path = derived / GRIPPER_WIDTH_NPZ
+    if not path.exists():
+        console.print("  gripper width: not measured (see the stages above)")
+        return
+    data = np.load(path)
+    rendered = np.array([true_width_m(session, truth.session_ns(t)) for t in data["t_s"]])
+    error_mm = np.abs(data["width_interp_m"] - rendered) * 1e3
+    console.print(
+        f"  gripper width: fingers seen in {data['detected'].mean():.0%} of "
+        f"{len(error_mm)} episode frames; error against the rendered width median "
+        f"{np.median(error_mm):.2f} mm, max {error_mm.max():.2f} mm"
     )
 
 

@@ -4,6 +4,7 @@ each file) and version are unchanged, and whose outputs all exist, is skipped.""
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 from pydantic import BaseModel, Field
@@ -15,7 +16,8 @@ STAMPS = ".stamps.json"
 
 class StageStamp(BaseModel):
     version: int
-    inputs: dict[str, tuple[int, int]]  # path relative to the session -> (size, mtime_ns)
+    # path relative to the session ("../../config/..." for the data root's) -> (size, mtime_ns)
+    inputs: dict[str, tuple[int, int]]
     outputs: list[str]
 
 
@@ -27,7 +29,7 @@ def file_stamps(session_dir: Path, paths: list[Path]) -> dict[str, tuple[int, in
     out = {}
     for p in sorted(paths):
         st = p.stat()
-        out[str(p.relative_to(session_dir))] = (st.st_size, st.st_mtime_ns)
+        out[os.path.relpath(p, session_dir)] = (st.st_size, st.st_mtime_ns)
     return out
 
 

@@ -14,9 +14,10 @@ its timestamps and the MCAP only sync-camera frames), so 30-minute sessions stay
 
 from __future__ import annotations
 
+import json
 import math
 import random
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from fractions import Fraction
@@ -27,7 +28,15 @@ import av
 import cv2
 import numpy as np
 import simplejpeg
+import yaml
 
+from server.pipeline.gripper import (
+    ARUCO_CONFIG,
+    CALIBRATION_CLIP,
+    INTRINSICS,
+    Fisheye,
+    fisheye_for,
+)
 from server.pipeline.video import SHUTTER_TAG
 from shared.manifest import (
     ClockInfo,
@@ -45,6 +54,9 @@ from shared.topics import STREAM_TOPICS, SYNC_IMAGE
 
 SESSION_EPOCH_NS = 1_765_620_000_000_000_000  # 2025-12-13, so timestamps read like dates
 MARKER_PX = 240  # marker (with quiet zone) in screen pixels before warping
+
+
+Scene = Callable[[int], np.ndarray]  # session ns -> grey frame, for the GoPro between phases
 
 
 def video_rate(fps: float) -> Fraction:
@@ -194,15 +206,23 @@ def gopro_frames(
     exposure_s: float,
     seed: int,
     keep: list[tuple[int, int]] | None = None,
+    scene: Scene | None = None,
 ) -> Iterator[tuple[int, np.ndarray]]:
-    """(index, image) of GoPro frames whose session time is in one of `keep` (all if None)."""
+    """(index, image) of GoPro frames whose session time is in one of `keep` (all if None).
+
+    Away from the sync phases (0.3 s margin) `scene`, if given, draws the frame instead.
+    """
     view = ScreenView(screen, size, seed)
+    phases = _phase_spans(screen)
     rate = float(video_rate(fps))
     for i in range(n_frames):
         t0 = clock.session_ns(i / rate)
         if keep is not None and not any(a <= t0 < b for a, b in keep):
             continue
-        yield i, view.frame(t0, t0 + round(exposure_s * clock.scale * 1e9))
+        if scene is not None and not any(a <= t0 < b for a, b in phases):
+            yield i, scene(t0)
+        else:
+            yield i, view.frame(t0, t0 + round(exposure_s * clock.scale * 1e9))
 
 
 def render_gopro_clip(
@@ -216,18 +236,22 @@ def render_gopro_clip(
     fps: float = 59.94,
     exposure_s: float = 1 / 240,
     seed: int = 0,
+    scene: Scene | None = None,
 ) -> Path:
     """Write `out` (one chapter): what a GoPro filming `screen` records.
 
     The clip's time 0 is session time `offset_ns` (when the GoPro started) and its clock
     runs `drift_ppm` fast: session_ns = offset_ns + (1 + drift_ppm 1e-6) * clip_s * 1e9.
-    It records until session time `session_stop_ns`.
+    It records until session time `session_stop_ns`. Away from the sync phases `scene`
+    (session ns -> grey image of `size`) draws what the camera sees, e.g. `finger_scene`.
     """
     clock = GoproClock(offset_ns, drift_ppm)
     n = int((session_stop_ns - offset_ns) / clock.scale * 1e-9 * float(video_rate(fps)))
     if n < 1:
         raise ValueError("session_stop_ns must come after offset_ns")
-    frames = gopro_frames(screen, clock, n, size=size, fps=fps, exposure_s=exposure_s, seed=seed)
+    frames = gopro_frames(
+        screen, clock, n, size=size, fps=fps, exposure_s=exposure_s, seed=seed, scene=scene
+    )
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     (path,) = write_gopro_chapters(frames, out.parent, size, fps, exposure_s, recording=9999)
@@ -520,3 +544,52 @@ def render_gripper_clip(
         for i, wm in enumerate(widths_m)
     )
     return write_gopro_chapters(frames, out_dir, fisheye.size, fps, 1 / 240, recording)
+
+
+def finger_scene(fisheye: Fisheye, width_at: Callable[[int], float]) -> Scene:
+    """The finger markers `width_at(session ns)` metres apart, as the GoPro sees them."""
+
+    @lru_cache(maxsize=256)
+    def frame(width_um: int) -> np.ndarray:  # a held width is rendered once
+        return render_finger_frame(width_um * 1e-6, fisheye)
+
+    return lambda t_ns: frame(round(width_at(t_ns) * 1e6))
+
+
+# A GoPro-like fisheye at 2.7K in UMI's OpenICC JSON format (made up, near a HERO9's).
+SYNTHETIC_INTRINSICS: dict = {
+    "intrinsic_type": "FISHEYE",
+    "image_width": 2704,
+    "image_height": 2028,
+    "fps": 59.94,
+    "intrinsics": {
+        "focal_length": 800.0,
+        "aspect_ratio": 1.0,
+        "principal_pt_x": 1352.0,
+        "principal_pt_y": 1014.0,
+        "radial_distortion_1": -0.02,
+        "radial_distortion_2": -0.02,
+        "radial_distortion_3": 0.0017,
+        "radial_distortion_4": -0.0002,
+        "skew": 0.0,
+    },
+}
+
+
+def write_gripper_config(
+    directory: Path, size: tuple[int, int], range_m: tuple[float, float] = (0.02, 0.09)
+) -> Fisheye:
+    """A gripper config as UMI's files give it (`aruco_config.yaml`, `gopro_intrinsics.json`)
+    plus a `calibration.mp4` of the fingers closing to `range_m[0]` and opening to
+    `range_m[1]`, all for a GoPro video of `size`. Returns the camera (a `Fisheye`)."""
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    aruco = {"aruco_dict": {"predefined": "DICT_4X4_50"}, "marker_size_map": {0: 0.016, 1: 0.016}}
+    (directory / ARUCO_CONFIG).write_text(yaml.safe_dump(aruco))
+    (directory / INTRINSICS).write_text(json.dumps(SYNTHETIC_INTRINSICS, indent=2))
+    fisheye = fisheye_for(SYNTHETIC_INTRINSICS, size)
+    widths = list(np.linspace(range_m[0], range_m[1], 8))
+    (clip,) = render_gripper_clip(directory / "calibration-clip", widths, fisheye)
+    clip.replace(directory / CALIBRATION_CLIP)
+    (directory / "calibration-clip").rmdir()
+    return fisheye

@@ -5,7 +5,9 @@ from __future__ import annotations
 import json
 import re
 from pathlib import Path
+from typing import TypeVar
 
+import numpy as np
 from fastapi import APIRouter, Depends, Form, Request
 from fastapi.responses import FileResponse, HTMLResponse, RedirectResponse, Response
 from fastapi.staticfiles import StaticFiles
@@ -15,6 +17,8 @@ from pydantic import BaseModel, ValidationError
 from server.context import ServerContext, get_context
 from server.errors import NotFound, ServiceError
 from server.gopro import group_recordings
+from server.pipeline.gripper import WIDTH_JSON, WIDTH_NPZ, GripperSummary
+from server.pipeline.imu import IMU_JSON, ImuSummary
 from server.pipeline.ingest import INDEX_NAME, SessionIndex
 from server.security import COOKIE_NAME, Principal, token_from_request, verify_token
 from server.sessions import FileView, SessionView, get_session, list_sessions, session_view
@@ -25,6 +29,7 @@ WEB_DIR = Path(__file__).resolve().parent
 router = APIRouter(include_in_schema=False)
 _env = Environment(loader=FileSystemLoader(WEB_DIR / "templates"), autoescape=select_autoescape())
 static = StaticFiles(directory=WEB_DIR / "static")
+BaseModelT = TypeVar("BaseModelT", bound=BaseModel)
 
 
 class SyncFit(BaseModel):
@@ -105,16 +110,19 @@ def session_page(
     except ServiceError as exc:
         return _render("error.html", exc.status, user=user, message=exc.message)
     raw, derived = ctx.root.raw_dir(session_id), ctx.root.derived_dir(session_id)
+    index = _model(derived / INDEX_NAME, SessionIndex)
     return _render(
         "session.html",
         user=user,
         s=view,
         manifest=_manifest(raw),
-        index=_index(derived),
-        rate_plots=_rate_plots(_index(derived)),
+        index=index,
+        rate_plots=_rate_plots(index),
         recordings=_recordings(view),
         sync=_sync(derived),
         episodes_derived=_json_list(derived / "episodes.json"),
+        gripper=_gripper(derived),
+        imu=_model(derived / IMU_JSON, ImuSummary),
     )
 
 
@@ -138,13 +146,6 @@ def _manifest(raw: Path):
     try:
         return read_manifest(raw)
     except (OSError, ValueError):
-        return None
-
-
-def _index(derived: Path) -> SessionIndex | None:
-    try:
-        return SessionIndex.model_validate_json((derived / INDEX_NAME).read_bytes())
-    except (OSError, ValidationError):
         return None
 
 
@@ -176,6 +177,30 @@ def _sync(derived: Path) -> dict | None:
     ]
     plot = line_svg(residuals, x_label="GoPro s", y_label="residual ms", zero_line=True)
     return {"fit": fit, "plot": plot}
+
+
+def _gripper(derived: Path) -> dict | None:
+    summary = _model(derived / WIDTH_JSON, GripperSummary)
+    if summary is None:
+        return None
+    try:
+        with np.load(derived / WIDTH_NPZ) as data:
+            points = [
+                (float(t), float(w) * 1e3)
+                for t, w in zip(data["t_s"], data["width_interp_m"], strict=True)
+                if np.isfinite(w)
+            ]
+    except (OSError, ValueError, KeyError):
+        points = []
+    plot = line_svg(points[:: max(1, len(points) // 2000)], x_label="GoPro s", y_label="width mm")
+    return {"summary": summary, "plot": plot}
+
+
+def _model(path: Path, model: type[BaseModelT]) -> BaseModelT | None:
+    try:
+        return model.model_validate_json(path.read_bytes())
+    except (OSError, ValidationError):
+        return None
 
 
 def _json_list(path: Path) -> list[dict] | None:

@@ -1,4 +1,5 @@
-"""The session page shows the sync fit with its residual plot and the derived episodes."""
+"""The session page shows the sync fit with its residual plot, the derived episodes, the
+gripper width and the GoPro IMU."""
 
 from __future__ import annotations
 
@@ -6,6 +7,10 @@ import json
 
 from device.uploader import upload_pending
 from server.demo_support import make_session
+from server.pipeline.gripper import load_config, run_gripper
+from server.pipeline.imu import run_imu
+from server.pipeline.synthetic import render_gripper_clip, write_gripper_config
+from server.pipeline.video import probe_chapters
 
 SYNC = {
     "scale": 1.000012,
@@ -86,3 +91,25 @@ def test_upload_state_of_a_file_in_progress(server, tmp_path, tus):
         assert len(c.get(f"/api/v1/sessions/{sid}/files").json()) == 1
     raw = server.data_root / "sessions" / sid / "raw"
     assert (raw / "segment_0000.mcap").read_bytes() == data
+
+
+def test_session_page_shows_gripper_width_and_imu(server, tmp_path, shared_data):
+    pi = tmp_path / "pi"
+    sid = make_session(pi, segments=1, frames=5, seed=73).name
+    assert upload_pending(pi, server.url, server.device_token).errors == []
+    derived = server.data_root / "sessions" / sid / "derived"
+    with server.client() as c:
+        c.cookies.set("vitamin_token", server.user_token)
+        before = c.get(f"/sessions/{sid}").text
+        assert "Gripper width" not in before and "GoPro IMU" not in before
+        # the stages' own outputs: a synthetic finger clip, the real HERO5 file's IMU
+        camera = write_gripper_config(tmp_path / "gripper", (960, 720), range_m=(0.02, 0.08))
+        clip = render_gripper_clip(tmp_path / "clip", [0.03, 0.04, 0.05, 0.06], camera)
+        grip = run_gripper(probe_chapters(clip), load_config(tmp_path / "gripper"), derived)
+        imu = run_imu(probe_chapters([shared_data / "gopro" / "karma_hero5.mp4"]), derived)
+        html = c.get(f"/sessions/{sid}").text
+    cal = grip.calibration
+    assert "Gripper width" in html and "100.0 % of 4 episode frames" in html
+    assert f"{1000 * cal.min_width:.1f} – {1000 * cal.max_width:.1f} mm (calibration.mp4)" in html
+    assert 'aria-label="width mm"' in html
+    assert "GoPro IMU" in html and f"{imu.samples} at {imu.rate_hz:.1f} Hz" in html

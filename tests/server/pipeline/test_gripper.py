@@ -17,8 +17,15 @@ from server.pipeline.gripper import (
     load_config,
     run_gripper,
 )
-from server.pipeline.synthetic import render_gripper_clip
+from server.pipeline.synthetic import (
+    finger_scene,
+    render_gopro_clip,
+    render_gripper_clip,
+    video_rate,
+    write_gripper_config,
+)
 from server.pipeline.video import probe_chapters
+from shared.sync_markers import MarkerSchedule, SyncScreen
 
 SIZE = (960, 720)
 
@@ -78,3 +85,29 @@ def test_bad_config_is_a_clear_error(config_dir):
     (config_dir / "aruco_config.yaml").write_text("aruco_dict: {predefined: NOT_A_DICT}\n")
     with pytest.raises(GripperError, match="not usable"):
         load_config(config_dir)
+
+
+def test_synthetic_config_and_a_gopro_clip_with_sync_phase_and_fingers(tmp_path):
+    """What the demo films: the sync screen in its phase, the fingers everywhere else."""
+    size, t0, stop = (960, 720), 10**18, 10**18 + 3 * 10**9
+    cam = write_gripper_config(tmp_path / "config", size, range_m=(0.02, 0.08))
+    config = load_config(tmp_path / "config")
+    screen = SyncScreen(((t0 + 1_000_000_000, MarkerSchedule.generate(0.6, seed=3)),))
+
+    def width_at(t_ns: int) -> float:
+        return 0.03 + 0.045 * (t_ns - t0) / (stop - t0)  # opening steadily
+
+    clip = tmp_path / "GX010001.MP4"
+    render_gopro_clip(screen, clip, offset_ns=t0, session_stop_ns=stop, drift_ppm=0.0,
+                      size=size, scene=finger_scene(cam, width_at))  # fmt: skip
+    summary = run_gripper(probe_chapters([clip]), config, tmp_path / "derived")
+    data = np.load(tmp_path / "derived" / WIDTH_NPZ)
+    t_ns = t0 + np.arange(len(data["detected"])) / float(video_rate(59.94)) * 1e9
+    in_phase = (t_ns >= t0 + 0.7e9) & (t_ns < t0 + 1.9e9)  # the phase with its 0.3 s margin
+    assert np.array_equal(data["detected"], ~in_phase)  # fingers seen exactly outside it
+    truth = np.array([width_at(int(t)) for t in t_ns])
+    error = np.abs(data["width_m"] - truth)[~in_phase]
+    assert np.median(error) < 0.0007 and error.max() < 0.002  # 180 frames: a wider tail
+    assert summary.calibration_source == "calibration.mp4"
+    assert summary.calibration.min_width == pytest.approx(0.02, abs=0.0015)
+    assert summary.calibration.max_width == pytest.approx(0.08, abs=0.0015)

@@ -11,6 +11,7 @@ import pytest
 
 from server.pipeline.episodes import stream_times
 from server.pipeline.process import ProcessingError, process_session, render_summary_text
+from server.pipeline.synthetic import write_gripper_config
 from server.pipeline.video import frame_times, probe_chapters, session_gopro_files
 
 MAX_ERROR_S = 0.003
@@ -163,3 +164,23 @@ def test_gripper_stage_measures_the_episode_frames(processed, tmp_path, shared_d
     assert "gripper width: detected in 0%" in render_summary_text(summary)
     again = process_session(copy)
     assert {r.name: r.status for r in again.stages}["gripper"] == "unchanged"
+
+
+def test_gripper_config_of_the_data_root_is_an_input_of_the_stage(processed, tmp_path):
+    session_dir, _, _ = processed
+    copy = tmp_path / "root" / "sessions" / session_dir.name
+    shutil.copytree(session_dir, copy)
+    config = tmp_path / "root" / "config" / "gripper"
+    write_gripper_config(config, (320, 240))
+    summary = process_session(copy)
+    assert {r.name: r.status for r in summary.stages}["gripper"] == "ran"
+    assert summary.gripper.calibration_source == "calibration.mp4"
+    stamps = json.loads((copy / "derived" / ".stamps.json").read_text())
+    assert "../../config/gripper/aruco_config.yaml" in stamps["stages"]["gripper"]["inputs"]
+    again = process_session(copy)
+    assert {r.name: r.status for r in again.stages}["gripper"] == "unchanged"
+    (config / "aruco_config.yaml").write_text(
+        (config / "aruco_config.yaml").read_text().replace("0.016", "0.0165")
+    )
+    changed = process_session(copy)  # a new config is a new input: measured again
+    assert {r.name: r.status for r in changed.stages}["gripper"] == "ran"
