@@ -11,6 +11,7 @@ oldest first).
 
 from __future__ import annotations
 
+import json
 import logging
 import random
 import shutil
@@ -122,11 +123,7 @@ class ServerApi:
 
     def _check(self, response: requests.Response, what: str) -> requests.Response:
         if response.status_code >= 400:
-            try:
-                detail = response.json().get("detail")
-            except ValueError:
-                detail = response.text[:200]
-            raise UploadError(f"{what}: HTTP {response.status_code}: {detail}")
+            raise UploadError(f"{what}: HTTP {response.status_code}: {_detail(response.text)}")
         return response
 
     def put_manifest(self, manifest: SessionManifest) -> dict:
@@ -151,7 +148,17 @@ def _tus_failure(exc: TusCommunicationError) -> str:
     content = exc.response_content
     if isinstance(content, bytes):
         content = content.decode(errors="replace")
-    return f"HTTP {exc.status_code}: {content or exc}" if exc.status_code else str(exc)
+    detail = _detail(content) if content else str(exc)
+    return f"HTTP {exc.status_code}: {detail}" if exc.status_code else str(exc)
+
+
+def _detail(body: str) -> str:
+    """The server's error message (`{"detail": ...}`), else the start of the body."""
+    try:
+        detail = json.loads(body).get("detail")
+    except (ValueError, AttributeError):
+        detail = None
+    return str(detail) if detail else body[:200]
 
 
 def upload_file(

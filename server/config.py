@@ -17,6 +17,9 @@ class ServerSettings(BaseSettings):
     database_url: str | None = Field(None, description="SQLAlchemy URL; default SQLite file")
     max_upload_bytes: int = Field(64 * GIB, gt=0, description="largest file one upload may be")
     max_manifest_bytes: int = Field(16 << 20, gt=0)
+    min_free_bytes: int = Field(
+        GIB, ge=0, description="an upload is refused (507) if it would leave less free"
+    )
     upload_expiry_days: float = Field(14.0, gt=0, description="unfinished uploads kept this long")
     job_workers: int = Field(2, ge=1, le=64)
     job_lease_s: float = Field(60.0, gt=0)

@@ -18,6 +18,7 @@ import hashlib
 import logging
 import os
 import secrets
+import shutil
 from dataclasses import dataclass, field
 
 import anyio
@@ -146,6 +147,7 @@ def create_upload(
             token_id=principal.token_id,
         )
         if not done:
+            _check_free_space(ctx, upload_length)
             _create_part(ctx, upload.id)
         s.add(upload)
     log.info("upload %s created: %s/%s %d bytes", upload.id, session_id, name, upload_length)
@@ -153,6 +155,17 @@ def create_upload(
     if done:
         headers["Upload-Offset"] = str(upload_length)
     return Response(status_code=201, headers=headers)
+
+
+def _check_free_space(ctx: ServerContext, length: int) -> None:
+    free = shutil.disk_usage(ctx.root.uploads).free
+    floor = ctx.settings.min_free_bytes
+    if free - length < floor:
+        raise InsufficientStorage(
+            f"the server's data disk has {free / 1e9:.2f} GB free; this upload of "
+            f"{length / 1e9:.2f} GB would leave less than the floor of {floor / 1e9:.2f} GB "
+            "(VITAMIN_MIN_FREE_BYTES); try again once space is freed"
+        )
 
 
 def _already_have(s, session_id: str, kind: str, name: str, length: int, sha: str | None):

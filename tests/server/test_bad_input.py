@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 from collections.abc import Iterator
 
 import pytest
 
+from device.uploader import upload_pending
 from server.demo_support import LiveServer, live_server, make_session
 from shared.manifest import read_manifest
 from shared.mcapio import file_sha256
@@ -273,3 +275,23 @@ def test_stale_unfinished_uploads_expire(srv, session, tmp_path, tus):
     with srv.client(srv.device_token) as c:
         assert c.head(loc, headers=tus.TUS).status_code == 410
     assert not (srv.data_root / "uploads" / f"{upload_id}.part").exists()
+
+
+def test_a_full_data_disk_refuses_uploads_with_507_and_the_device_keeps_its_data(tmp_path):
+    # a floor above the disk's size: the server's disk counts as full for any upload
+    floor = shutil.disk_usage(tmp_path).total
+    full = live_server(tmp_path / "full", env={"VITAMIN_MIN_FREE_BYTES": str(floor)})
+    try:
+        pi = tmp_path / "pi"
+        session_dir = make_session(pi, segments=2, frames=5, seed=19)
+        before = {p.name: file_sha256(p) for p in session_dir.glob("segment_*.mcap")}
+        report = upload_pending(pi, full.url, full.device_token, delete_confirmed=True)
+        assert len(report.errors) == 1 and "507" in report.errors[0]
+        assert "HTTP 507: the server's data disk has" in report.errors[0]
+        assert "VITAMIN_MIN_FREE_BYTES" in report.errors[0]
+        assert {p.name: file_sha256(p) for p in session_dir.glob("segment_*.mcap")} == before
+        assert list((full.data_root / "uploads").iterdir()) == []
+        with full.client() as c:
+            assert c.get("/healthz").status_code == 200
+    finally:
+        full.proc.stop()
