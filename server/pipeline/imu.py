@@ -12,14 +12,19 @@ times are spread over each GPMF payload, see `orientation_samples`).
 from __future__ import annotations
 
 import io
+import sys
 from pathlib import Path
 
 import numpy as np
-import telemetry_parser
 from pydantic import BaseModel
 
 from server.pipeline.video import Chapter
 from shared.manifest import write_atomic
+
+try:
+    import telemetry_parser
+except ImportError:  # no build for this Python (0.3 has wheels up to 3.12): stage skipped
+    telemetry_parser = None
 
 IMU_NPZ = "gopro_imu.npz"
 IMU_JSON = "gopro_imu.json"
@@ -39,6 +44,11 @@ class ImuSummary(BaseModel):
 
 
 def _parser(path: Path) -> telemetry_parser.Parser:
+    if telemetry_parser is None:
+        raise ImuError(
+            f"telemetry-parser is not installed (no build for Python {sys.version_info.major}."
+            f"{sys.version_info.minor}; it has wheels for 3.11 and 3.12)"
+        )
     try:
         return telemetry_parser.Parser(str(path))
     except Exception as exc:  # the Rust parser raises plain Exceptions of several kinds

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
 from device.uploader import upload_pending
 from server.demo_support import make_session
 from server.pipeline.gripper import load_config, run_gripper
@@ -94,6 +96,7 @@ def test_upload_state_of_a_file_in_progress(server, tmp_path, tus):
 
 
 def test_session_page_shows_gripper_width_and_imu(server, tmp_path, shared_data):
+    pytest.importorskip("telemetry_parser", reason="no telemetry-parser build for this Python")
     pi = tmp_path / "pi"
     sid = make_session(pi, segments=1, frames=5, seed=73).name
     assert upload_pending(pi, server.url, server.device_token).errors == []

@@ -17,6 +17,9 @@ from server.pipeline.imu import (
 )
 from server.pipeline.video import probe_chapters
 
+# telemetry-parser 0.3 has wheels for Python 3.11 and 3.12 only; elsewhere the stage skips
+pytest.importorskip("telemetry_parser", reason="no telemetry-parser build for this Python")
+
 
 @pytest.fixture(scope="module")
 def hero5(shared_data):
