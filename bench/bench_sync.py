@@ -125,7 +125,8 @@ def throughput(seconds: float) -> None:
         print(f"  rendered {seconds:.0f} s 2704x2028 clip in {time.perf_counter() - t0:.0f} s")
         with av.open(str(clip)) as c:
             s = c.streams.video[0]
-            print(f"  {s.codec_context.name} {s.width}x{s.height} {float(s.average_rate):.2f} fps")
+            cc = s.codec_context
+            print(f"  {cc.name} {cc.width}x{cc.height} {float(s.average_rate):.2f} fps")
         decode = [decode_only_fps(clip)]
         detect = [detect_fps(clip)]
         decode.append(decode_only_fps(clip))  # interleaved runs: the machine is shared

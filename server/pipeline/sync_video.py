@@ -36,8 +36,9 @@ def render_sync_video(
     container = av.open(str(out), mode="w")
     try:
         stream = container.add_stream("libx264", rate=rate)
-        stream.width, stream.height, stream.pix_fmt = w, h, "yuv420p"
-        stream.options = {"preset": "veryfast", "crf": "18"}
+        cc = stream.codec_context  # (PyAV 19 deprecates these on the stream)
+        cc.width, cc.height, cc.pix_fmt = w, h, "yuv420p"
+        cc.options = {"preset": "veryfast", "crf": "18"}
         canvas = np.full((h, w), 255, np.uint8)
         y0, x0 = (h - side) // 2, (w - side) // 2
         shown = None

@@ -153,9 +153,10 @@ def _open_writer(path: Path, size: tuple[int, int], rate: Fraction, shutter_s: f
     container = av.open(str(path), mode="w", format="mp4")
     container.metadata["comment"] = f"vitamin synthetic GoPro {SHUTTER_TAG}{shutter_s:.9f}"
     stream = container.add_stream("libx264", rate=rate)
-    stream.width, stream.height = size
-    stream.pix_fmt = "yuv420p"
-    stream.options = {"preset": "ultrafast", "tune": "zerolatency", "crf": "20"}
+    cc = stream.codec_context  # (PyAV 19 deprecates these on the stream)
+    cc.width, cc.height = size
+    cc.pix_fmt = "yuv420p"
+    cc.options = {"preset": "ultrafast", "tune": "zerolatency", "crf": "20"}
     return container, stream
 
 

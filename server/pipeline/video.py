@@ -66,7 +66,15 @@ def probe_chapters(paths: list[Path]) -> list[Chapter]:
                 else:
                     duration = frames / fps
                 chapters.append(
-                    Chapter(path, start, duration, frames, fps, stream.width, stream.height)
+                    Chapter(
+                        path,
+                        start,
+                        duration,
+                        frames,
+                        fps,
+                        stream.codec_context.width,
+                        stream.codec_context.height,
+                    )  # fmt: skip
                 )
         except (av.error.FFmpegError, IndexError) as exc:
             raise VideoError(f"{path.name}: not a readable video ({exc})") from exc
@@ -143,7 +151,7 @@ def _decode(
 ) -> Iterator[GrayFrame]:
     with av.open(str(chapter.path)) as container:
         stream = container.streams.video[0]
-        stream.thread_type = "AUTO"
+        stream.codec_context.thread_type = "AUTO"
         if keyframes_only:
             stream.codec_context.skip_frame = "NONKEY"
         tb = stream.time_base or Fraction(1, 1)
