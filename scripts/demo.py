@@ -47,6 +47,7 @@ OUT = REPO / "demo-output"
 GOPRO_LEAD_NS = 2_500_000_000
 GOPRO_DRIFT_PPM = 40.0
 GOPRO_SIZE = (960, 720)
+SYNC_PHASE_S = 6.0  # the shortest phase the README recommends (docs/benchmarks.md)
 GRIPPER_CONFIG = OUT / "server" / "config" / "gripper"
 
 
@@ -69,7 +70,9 @@ def record(console: Console) -> SyntheticSession:
     console.rule("[bold]1. Record[/bold] (3 synthetic cameras, 3 episodes, ~25 s)")
     t0 = time.monotonic()
     session = record_synthetic_session(
-        OUT / "sessions", on_step=lambda step: console.print(f"  {step}")
+        OUT / "sessions",
+        sync_window_s=SYNC_PHASE_S,
+        on_step=lambda step: console.print(f"  {step}"),
     )
     m = session.manifest
     console.print(f"\nSession [bold]{m.session_id}[/bold] in {time.monotonic() - t0:.0f} s")
@@ -212,7 +215,7 @@ def compare_with_truth(console: Console, session: SyntheticSession, sync) -> Gop
         f"\n  recovered: GoPro started at {sync.offset_ns} ns, clock {sync.drift_ppm:+.1f} ppm"
         f"\n  alignment error over the whole clip: at most {max(map(abs, errors_ms)):.2f} ms"
         f" (fit's own sd {sync.uncertainty_ms:.2f} ms)"
-        "\n  (a 20 s demo pins the drift only loosely; sessions of minutes pin it to a few ppm,"
+        "\n  (a 25 s demo pins the drift only loosely; sessions of minutes pin it to a few ppm,"
         " see docs/benchmarks.md)"
     )
     return truth

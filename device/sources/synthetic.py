@@ -7,7 +7,9 @@ ready-made ~30 KB JPEGs, so a benchmark measures the recorder and not the encode
 
 Timing mimics a V4L2 camera: frame k is captured at open + k * period on
 CLOCK_MONOTONIC (plus optional jitter); a reader more than `buffers` frames late loses
-frames, which shows as a sequence gap. The exposure window is centred on the timestamp.
+frames, which shows as a sequence gap. Each frame's exposure starts at its true capture
+time, the instant its timestamp names (the aligner's convention, see the README); jitter
+moves the timestamp, not the exposure.
 A `Plug` simulates pulling the USB cable.
 """
 
@@ -118,8 +120,8 @@ class SyntheticSource(Source):
                     k = int((now - self._t0) // self._period_ns)  # the driver dropped these
                     continue
             jitter = self._jitter.randint(-opts.jitter_ns, opts.jitter_ns) if opts.jitter_ns else 0
-            t_ns = self.clock.from_monotonic_ns(due + jitter)
-            yield Frame(self._render(k, t_ns), t_ns, k, opts.exposure_us)
+            captured_ns = self.clock.from_monotonic_ns(due)
+            yield Frame(self._render(k, captured_ns), captured_ns + jitter, k, opts.exposure_us)
             k += 1
 
     def _check_plug(self) -> None:
@@ -150,9 +152,9 @@ class SyntheticSource(Source):
         return np.roll(self._scene, shift, axis=1)
 
     def _sync(self, k: int, t_ns: int) -> np.ndarray:
-        """The screen as the sensor integrates it over the exposure window around t_ns."""
+        """The screen as the sensor integrates it over the exposure starting at t_ns."""
         exposure_ns = (self.options.exposure_us or 0) * 1000 or int(self._period_ns)
-        a, b = t_ns - exposure_ns // 2, t_ns + exposure_ns - exposure_ns // 2
+        a, b = t_ns, t_ns + exposure_ns
         pieces = _exposure_pieces(self.options.screen, a, b)
         if len(pieces) == 1:
             return self._screen_frame(pieces[0][1], k)

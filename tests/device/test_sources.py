@@ -54,7 +54,7 @@ def test_exposure_straddling_a_change_is_a_blend():
     opts = SyntheticOptions(pattern="sync", screen=screen, exposure_us=20_000, quality=100)
     source = SyntheticSource("sync", 640, 480, 30, clock, opts)
     a, b = source._screen_frame(101, 0), source._screen_frame(202, 0)  # noqa: SLF001
-    blend = source._sync(0, start + 50_000_000)  # noqa: SLF001
+    blend = source._sync(0, start + 40_000_000)  # exposure 40-60 ms  # noqa: SLF001
     expected = (a.astype(np.float32) + b) / 2
     assert np.abs(blend - expected).max() <= 1.0
     differ = a != b
