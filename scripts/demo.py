@@ -47,7 +47,7 @@ OUT = REPO / "demo-output"
 GOPRO_LEAD_NS = 2_500_000_000
 GOPRO_DRIFT_PPM = 40.0
 GOPRO_SIZE = (960, 720)
-SYNC_PHASE_S = 6.0  # the shortest phase the README recommends (docs/benchmarks.md)
+SYNC_PHASE_S = 6.0  # the README asks for 10 s; 6 s keeps the demo short and meets the goal
 GRIPPER_CONFIG = OUT / "server" / "config" / "gripper"
 
 
