@@ -86,7 +86,7 @@ def _upload(work: Path, session_dir: Path, label: str, checksum: bool, total_mb:
         shutil.copytree(session_dir.parent, pi)  # fresh uploader state per run
         server0, client0 = proc.cpu_times(), resource.getrusage(resource.RUSAGE_SELF)
         t0 = time.perf_counter()
-        report = _upload_all(pi, srv.url, token, checksum)
+        report = upload_pending(pi, srv.url, token, checksum=checksum)
         seconds = time.perf_counter() - t0
         server1, client1 = proc.cpu_times(), resource.getrusage(resource.RUSAGE_SELF)
     finally:
@@ -104,19 +104,6 @@ def _upload(work: Path, session_dir: Path, label: str, checksum: bool, total_mb:
     }
 
 
-def _upload_all(pi: Path, url: str, token: str, checksum: bool):
-    if checksum:
-        return upload_pending(pi, url, token)
-    import device.uploader as up
-
-    original = up.upload_file
-    up.upload_file = lambda *a, **k: original(*a, **{**k, "checksum": False})
-    try:
-        return upload_pending(pi, url, token)
-    finally:
-        up.upload_file = original
-
-
 def main() -> None:
     cores = os.cpu_count()
     print(f"{FILES} files x {FILE_MB} MiB of MCAP over loopback; {cores} CPU cores, shared")
@@ -132,7 +119,7 @@ def main() -> None:
         print(f"for reference: copy + SHA-256            {total_mb / hashed_s:8.0f} MB/s  "
               f"(ratio to the limit {copy_s / hashed_s:.2f})")  # fmt: skip
         print(f"for reference: SHA-256 alone, in memory   {_sha256_mb_s():8.0f} MB/s")
-        for label, checksum in (("sha1-per-chunk", True), ("no-chunk-checksum", False)):
+        for label, checksum in (("no chunk checksum", False), ("SHA-1 per chunk", True)):
             r = _upload(work, session_dir, label, checksum, total_mb)
             print(
                 f"tus upload, {label:18}  {r['mb_s']:8.0f} MB/s  ({r['seconds']:.2f} s)  "

@@ -95,6 +95,8 @@ led = 27          # GPIO27 (pin 13) -> 330 ohm -> LED -> GND (pin 14)
 [server]
 # url = "http://workstation.local:8000"
 # token = "from `vitamin-server token create`"
+# delete_after_upload = false  # true: free the card once the server confirmed every file
+# chunk_checksum = false       # true: SHA-1 on every PATCH (a cut PATCH is then resent whole)
 
 [thresholds]
 free_space_floor = "1GiB"   # below this the session stops cleanly

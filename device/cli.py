@@ -101,6 +101,7 @@ def upload(
     options = {
         "delete_confirmed": cfg.server.delete_after_upload,
         "free_space_floor": int(cfg.thresholds.free_space_warn),
+        "checksum": cfg.server.chunk_checksum,
     }
     if not once:
         logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")

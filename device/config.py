@@ -103,6 +103,11 @@ class ServerConfig(_Strict):
     delete_after_upload: bool = Field(
         default=False, description="delete a session once the server confirmed every file"
     )
+    chunk_checksum: bool = Field(
+        default=False,
+        description="SHA-1 on every PATCH: a damaged chunk is refused alone, but a PATCH cut "
+        "short is then resent whole (the file's SHA-256 is checked either way)",
+    )
 
 
 class Thresholds(_Strict):

@@ -168,13 +168,14 @@ def upload_file(
     path: Path,
     sha256: str,
     chunk_size: int = DEFAULT_CHUNK,
-    checksum: bool = True,
+    checksum: bool = False,
     progress: Progress | None = None,
 ) -> int:
     """Send one file with tus, resuming a stored upload URL; returns the bytes sent.
 
     With `checksum` every PATCH carries its SHA-1 (tus checksum extension), so the server
-    drops a chunk damaged on the way; a chunk cut short is then resent whole.
+    drops a chunk damaged on the way; a chunk cut short is then resent whole. Without it
+    the server keeps what arrived of a cut PATCH; the file's SHA-256 is checked either way.
     """
     metadata = {"session_id": session_id, "filename": path.name, "sha256": sha256}
     storage = _UrlStorage(store, session_id, path.name)
@@ -213,6 +214,7 @@ def upload_session(
     chunk_size: int = DEFAULT_CHUNK,
     report: UploadReport | None = None,
     progress: Progress | None = None,
+    checksum: bool = False,
 ) -> bool:
     """Send what is new of one session; True once its final manifest's files are confirmed."""
     report = report or UploadReport()
@@ -227,7 +229,7 @@ def upload_session(
         if not _confirmed(server_files.get(seg.file), seg.sha256):
             path = session_dir / seg.file
             sent = upload_file(
-                api, store, sid, path, seg.sha256, chunk_size=chunk_size, progress=progress
+                api, store, sid, path, seg.sha256, chunk_size, checksum, progress=progress
             )
             report.bytes_sent += sent
             report.files_uploaded.append(f"{sid}/{seg.file}")
@@ -263,6 +265,7 @@ def upload_pending(
     delete_confirmed: bool = False,
     free_space_floor: int = 0,
     progress: Progress | None = None,
+    checksum: bool = False,
 ) -> UploadReport:
     """Upload everything not yet confirmed, once; apply retention; return what happened.
 
@@ -277,7 +280,7 @@ def upload_pending(
     for session_dir in session_dirs(data_dir):
         report.sessions_seen += 1
         try:
-            if upload_session(api, store, session_dir, chunk_size, report, progress):
+            if upload_session(api, store, session_dir, chunk_size, report, progress, checksum):
                 complete.append(session_dir)
                 report.sessions_complete.append(session_dir.name)
         except (UploadError, requests.RequestException, TusCommunicationError) as exc:
