@@ -39,6 +39,7 @@ from server.pipeline.synthetic import (  # noqa: E402
     render_gopro_clip,
     write_gripper_config,
 )
+from shared.clock import ns_from_datetime  # noqa: E402
 
 OUT = REPO / "demo-output"
 
@@ -84,7 +85,7 @@ def record(console: Console) -> SyntheticSession:
         exposure = f"{s.exposure_us} us" if s.exposure_us else "auto"
         table.add_row(s.name, s.topic, str(s.frames), str(s.drops), f"{s.fps:g}", exposure)
     console.print(table)
-    start_ns = int(m.started_at.timestamp() * 1e9)
+    start_ns = ns_from_datetime(m.started_at)
     episodes = Table("episode", "start", "stop", "duration", "start_ns (session clock)")
     for e in m.episodes:
         stop = f"+{(e.stop_ns - start_ns) / 1e9:.2f} s" if e.stop_ns else "open"
@@ -137,13 +138,13 @@ def true_width_m(session: SyntheticSession, t_ns: int) -> float:
 
 def session_stop_ns(session: SyntheticSession) -> int:
     m = session.manifest
-    return int(m.ended_at.timestamp() * 1e9) if m.ended_at else session.sync_windows_ns[-1][1]
+    return ns_from_datetime(m.ended_at) if m.ended_at else session.sync_windows_ns[-1][1]
 
 
 def render_gopro(console: Console, session: SyntheticSession) -> Path:
     console.rule("[bold]3. GoPro[/bold] (synthetic clip of the same screen)")
     m = session.manifest
-    start_ns = int(m.started_at.timestamp() * 1e9)
+    start_ns = ns_from_datetime(m.started_at)
     stop_ns = session_stop_ns(session)
     out = OUT / "gopro" / "GX010042.MP4"
     t0 = time.monotonic()
@@ -205,7 +206,7 @@ def wait_for_processing(console: Console, demo: UploadDemo, session: SyntheticSe
 def compare_with_truth(console: Console, session: SyntheticSession, sync) -> GoproClock:
     """The alignment error at the clip's first and last frames (it is linear in between)."""
     m = session.manifest
-    truth = GoproClock(int(m.started_at.timestamp() * 1e9) - GOPRO_LEAD_NS, GOPRO_DRIFT_PPM)
+    truth = GoproClock(ns_from_datetime(m.started_at) - GOPRO_LEAD_NS, GOPRO_DRIFT_PPM)
     last_s = (session_stop_ns(session) - truth.offset_ns) / truth.scale / 1e9
     errors_ms = [
         (sync.offset_ns + sync.scale * t * 1e9 - truth.session_ns(t)) / 1e6 for t in (0, last_s)
@@ -229,11 +230,12 @@ def compare_widths(
     if not path.exists():
         console.print("  gripper width: not measured (see the stages above)")
         return
-    data = np.load(path)
-    rendered = np.array([true_width_m(session, truth.session_ns(t)) for t in data["t_s"]])
-    error_mm = np.abs(data["width_interp_m"] - rendered) * 1e3
+    with np.load(path) as data:
+        t_s, width_m, detected = data["t_s"], data["width_interp_m"], data["detected"]
+    rendered = np.array([true_width_m(session, truth.session_ns(t)) for t in t_s])
+    error_mm = np.abs(width_m - rendered) * 1e3
     console.print(
-        f"  gripper width: fingers seen in {data['detected'].mean():.0%} of "
+        f"  gripper width: fingers seen in {detected.mean():.0%} of "
         f"{len(error_mm)} episode frames; error against the rendered width median "
         f"{np.median(error_mm):.2f} mm, max {error_mm.max():.2f} mm"
     )

@@ -10,14 +10,13 @@ import hashlib
 import hmac
 import re
 import secrets
-import time
 from dataclasses import dataclass
 from typing import Literal
 
 from fastapi import HTTPException, Request
 from pydantic import BaseModel
 
-from server.catalog import Catalog, Token
+from server.catalog import Catalog, Token, now
 from shared.manifest import SAFE_NAME_PATTERN
 
 COOKIE_NAME = "vitamin_token"
@@ -78,7 +77,7 @@ def revoke_token(catalog: Catalog, token_id: str) -> TokenInfo:
         if row is None:
             raise ValueError(f"no token with id {token_id!r} (`token list` shows them)")
         if row.revoked_at is None:
-            row.revoked_at = time.time()
+            row.revoked_at = now()
         return TokenInfo.model_validate(row, from_attributes=True)
 
 
