@@ -22,15 +22,15 @@ import numpy as np
 
 from server.pipeline.sync import SyncError, run_sync
 from server.pipeline.sync_detect import detect_gopro
-from server.pipeline.synthetic import (
+from server.pipeline.video import iter_gray_frames, probe_chapters
+from shared.sync_markers import MarkerSchedule, SyncScreen
+from synth.gopro_session import (
     GoproClock,
     SessionSpec,
     generate_session,
     gopro_frames,
     write_gopro_chapters,
 )
-from server.pipeline.video import iter_gray_frames, probe_chapters
-from shared.sync_markers import MarkerSchedule, SyncScreen
 
 DURATIONS_S = (60, 120, 240, 300, 600, 900, 1200, 1500, 1800, 1800)
 

@@ -18,9 +18,9 @@ from pathlib import Path
 import psutil
 
 from device.uploader import upload_pending
-from server.demo_support import mint_token, start_server
 from shared.manifest import SegmentInfo, write_manifest
 from shared.mcapio import SegmentWriter, file_sha256
+from synth.live import mint_token, start_server
 
 FILES = 4
 FILE_MB = 256
@@ -29,7 +29,7 @@ PAYLOAD = 1 << 20
 
 def _make_session(pi: Path, template_dir: Path) -> Path:
     """A session whose segments are FILES real MCAP files of FILE_MB each (random payloads)."""
-    from server.demo_support import make_session
+    from synth.live import make_session
 
     session_dir = make_session(pi, segments=1, frames=1, seed=99)
     (session_dir / "segment_0000.mcap").unlink()

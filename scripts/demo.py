@@ -29,17 +29,17 @@ from rich.table import Table
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from device.synthetic_session import SyntheticSession, record_synthetic_session  # noqa: E402
-from server.demo_support import UploadDemo, upload_demo  # noqa: E402
 from server.pipeline.gripper import WIDTH_NPZ as GRIPPER_WIDTH_NPZ  # noqa: E402
 from server.pipeline.process import process_session, render_summary_text  # noqa: E402
-from server.pipeline.synthetic import (  # noqa: E402
+from shared.clock import ns_from_datetime  # noqa: E402
+from synth.gopro_session import (  # noqa: E402
     GoproClock,
     finger_scene,
     render_gopro_clip,
     write_gripper_config,
 )
-from shared.clock import ns_from_datetime  # noqa: E402
+from synth.live import UploadDemo, upload_demo  # noqa: E402
+from synth.recorded import SyntheticSession, record_synthetic_session  # noqa: E402
 
 OUT = REPO / "demo-output"
 

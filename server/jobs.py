@@ -10,6 +10,7 @@ again). Job functions are named in `server.job_kinds.JOB_KINDS`.
 from __future__ import annotations
 
 import importlib
+import json
 import logging
 import multiprocessing
 import threading
@@ -17,9 +18,9 @@ import traceback
 from collections.abc import Callable, Mapping
 from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Protocol
+from typing import Any, Protocol
 
 from sqlalchemy import select, update
 from sqlalchemy.orm import Session
@@ -41,17 +42,37 @@ class Executor(Protocol):
         """A job was queued: look at the queue now."""
 
 
-def enqueue(s: Session, kind: str, session_id: str | None, max_attempts: int = 3) -> Job:
-    """Queue a job unless one of that kind is already waiting for the session.
+def enqueue(
+    s: Session,
+    kind: str,
+    session_id: str | None,
+    max_attempts: int = 3,
+    params: Mapping[str, Any] | None = None,
+) -> Job:
+    """Queue a job unless one of that kind with the same parameters is already waiting for
+    the session.
 
     A running one does not count: it may have started before the change that queues this.
+    `params` (JSON-serialisable) reach the job function as `JobContext.params`.
     """
+    params_json = json.dumps(dict(params), sort_keys=True) if params else None
     existing = s.scalars(
-        select(Job).where(Job.kind == kind, Job.session_id == session_id, Job.state == "queued")
+        select(Job).where(
+            Job.kind == kind,
+            Job.session_id == session_id,
+            Job.state == "queued",
+            Job.params_json == params_json if params_json else Job.params_json.is_(None),
+        )
     ).first()
     if existing is not None:
         return existing
-    job = Job(kind=kind, session_id=session_id, max_attempts=max_attempts, message="queued")
+    job = Job(
+        kind=kind,
+        session_id=session_id,
+        max_attempts=max_attempts,
+        message="queued",
+        params_json=params_json,
+    )
     s.add(job)
     s.flush()
     log.info("job %d queued: %s %s", job.id, kind, session_id or "")
@@ -68,6 +89,7 @@ class JobContext:
     root: DataRoot
     catalog: Catalog
     report: Callable[[float, str], None]
+    params: dict[str, Any] = field(default_factory=dict)
 
     def progress(self, fraction: float, message: str = "") -> None:
         self.report(max(0.0, min(1.0, float(fraction))), message)
@@ -97,11 +119,12 @@ def run_job(job_id: int, db_url: str, data_root: str, lease_s: float, kinds: dic
     with catalog.session() as s:
         job = s.get(Job, job_id)
         kind, session_id = job.kind, job.session_id
+        params = json.loads(job.params_json) if job.params_json else {}
     stop = threading.Event()
     beat = threading.Thread(target=_heartbeat, args=(catalog, job_id, lease_s, stop), daemon=True)
     beat.start()
     reporter = _Reporter(catalog, job_id, lease_s)
-    ctx = JobContext(job_id, kind, session_id, DataRoot(Path(data_root)), catalog, reporter)
+    ctx = JobContext(job_id, kind, session_id, DataRoot(Path(data_root)), catalog, reporter, params)
     try:
         message = resolve(kinds, kind)(ctx) or "done"
         _finish(catalog, job_id, "done", message, None)

@@ -101,6 +101,8 @@ def _v1(conn: Connection) -> None:
 
 # v2: GoPro metadata (model, firmware, timecode, ...) read with PyAV, kept per file.
 _V2 = ["ALTER TABLE files ADD COLUMN meta_json TEXT"]
+# v3: a job's parameters (an export's sessions and format, a training run's config), JSON.
+_V3 = ["ALTER TABLE jobs ADD COLUMN params_json TEXT"]
 
 
 def _ddl(statements: list[str]) -> Callable[[Connection], None]:
@@ -114,6 +116,7 @@ def _ddl(statements: list[str]) -> Callable[[Connection], None]:
 MIGRATIONS: list[tuple[int, str, Callable[[Connection], None]]] = [
     (1, "tokens, sessions, files, uploads, jobs", _v1),
     (2, "GoPro metadata per file", _ddl(_V2)),
+    (3, "job parameters", _ddl(_V3)),
 ]
 LATEST = MIGRATIONS[-1][0]
 

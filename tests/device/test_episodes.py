@@ -11,10 +11,10 @@ from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
 from device.recorder import RecorderState
-from device.synthetic_session import record_synthetic_session
 from shared import topics
 from shared.manifest import read_manifest
 from shared.mcapio import file_sha256, is_complete
+from synth.recorded import record_synthetic_session
 
 
 @pytest.fixture(scope="module")

@@ -7,8 +7,8 @@ import json
 import pytest
 
 from device.uploader import STATE_NAME, backlog, upload_pending
-from server import demo_support as fx
 from shared.mcapio import file_sha256
+from synth import live as fx
 
 
 @pytest.fixture(scope="module")

@@ -9,7 +9,7 @@ import sys
 import threading
 
 from device.uploader import backlog, run_daemon
-from server.demo_support import ServerProcess, free_port, live_server, make_session, mint_token
+from synth.live import ServerProcess, free_port, live_server, make_session, mint_token
 
 
 def _device(*args):

@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import httpx
 
-from device.synthetic_session import record_synthetic_session
-from server.demo_support import upload_demo
+from synth.live import upload_demo
+from synth.recorded import record_synthetic_session
 
 
 def test_recorded_session_is_uploaded_and_verified(tmp_path):

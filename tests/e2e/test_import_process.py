@@ -10,8 +10,8 @@ import time
 
 import httpx
 
-from server.demo_support import mint_token, start_server
-from server.pipeline.synthetic import SessionSpec, generate_session
+from synth.gopro_session import SessionSpec, generate_session
+from synth.live import mint_token, start_server
 
 
 def test_import_queues_verification_then_processing(tmp_path):

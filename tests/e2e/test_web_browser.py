@@ -9,7 +9,7 @@ import shutil
 import pytest
 
 from device.uploader import upload_pending
-from server.demo_support import live_server, make_session
+from synth.live import live_server, make_session
 
 TIMEOUT_MS = 120_000
 

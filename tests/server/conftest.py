@@ -10,7 +10,7 @@ from types import ModuleType
 
 import pytest
 
-from server.demo_support import LiveServer, live_server
+from synth.live import LiveServer, live_server
 
 HERE = Path(__file__).resolve().parent
 

@@ -10,9 +10,9 @@ from collections.abc import Iterator
 import pytest
 
 from device.uploader import upload_pending
-from server.demo_support import LiveServer, live_server, make_session
 from shared.manifest import read_manifest
 from shared.mcapio import file_sha256
+from synth.live import LiveServer, live_server, make_session
 
 MAX_UPLOAD = 4 << 20
 MAX_MANIFEST = 64 << 10

@@ -9,8 +9,8 @@ from urllib.parse import urlsplit
 
 import pytest
 
-from server.demo_support import make_session
 from shared.manifest import read_manifest
+from synth.live import make_session
 
 JSON = {"Content-Type": "application/json"}
 

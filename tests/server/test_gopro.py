@@ -9,9 +9,9 @@ from tusclient.client import TusClient
 from tusclient.exceptions import TusCommunicationError
 
 from device.uploader import upload_pending
-from server.demo_support import make_session
 from server.gopro import NotAVideoError, group_recordings, read_metadata
 from shared.mcapio import file_sha256
+from synth.live import make_session
 
 
 def test_metadata_of_a_real_hero5_clip(shared_data):

@@ -11,9 +11,9 @@ from pathlib import Path
 import httpx
 
 from device.uploader import STATE_NAME, upload_pending
-from server.demo_support import live_server, make_session
 from shared.manifest import read_manifest
 from shared.mcapio import file_sha256
+from synth.live import live_server, make_session
 
 CLIENT = Path(__file__).with_name("interrupted_client.py")
 CHUNK = 64 << 10

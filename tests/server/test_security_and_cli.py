@@ -7,8 +7,8 @@ import subprocess
 import sys
 
 from server.catalog import Catalog, Token
-from server.demo_support import make_session
 from server.security import create_token, verify_token
+from synth.live import make_session
 
 
 def test_only_token_hashes_are_stored(tmp_path):

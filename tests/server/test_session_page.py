@@ -8,11 +8,11 @@ import json
 import pytest
 
 from device.uploader import upload_pending
-from server.demo_support import make_session
 from server.pipeline.gripper import load_config, run_gripper
 from server.pipeline.imu import run_imu
-from server.pipeline.synthetic import render_gripper_clip, write_gripper_config
 from server.pipeline.video import probe_chapters
+from synth.gopro_session import render_gripper_clip, write_gripper_config
+from synth.live import make_session
 
 SYNC = {
     "scale": 1.000012,

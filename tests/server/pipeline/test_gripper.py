@@ -17,15 +17,15 @@ from server.pipeline.gripper import (
     load_config,
     run_gripper,
 )
-from server.pipeline.synthetic import (
+from server.pipeline.video import probe_chapters
+from shared.sync_markers import MarkerSchedule, SyncScreen
+from synth.gopro_session import (
     finger_scene,
     render_gopro_clip,
     render_gripper_clip,
     video_rate,
     write_gripper_config,
 )
-from server.pipeline.video import probe_chapters
-from shared.sync_markers import MarkerSchedule, SyncScreen
 
 SIZE = (960, 720)
 

@@ -11,8 +11,8 @@ import pytest
 
 from server.pipeline.episodes import stream_times
 from server.pipeline.process import ProcessingError, process_session, render_summary_text
-from server.pipeline.synthetic import write_gripper_config
 from server.pipeline.video import frame_times, probe_chapters, session_gopro_files
+from synth.gopro_session import write_gripper_config
 
 MAX_ERROR_S = 0.003
 

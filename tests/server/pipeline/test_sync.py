@@ -10,14 +10,14 @@ import pytest
 
 from server.pipeline.sync import SyncError, align, refresh_lock_warnings, run_sync
 from server.pipeline.sync_detect import FrameIds, detect_gopro, detect_sync_camera
-from server.pipeline.synthetic import (
+from server.pipeline.video import probe_chapters, session_gopro_files
+from shared.topics import SYNC_IMAGE
+from synth.gopro_session import (
     RefreshedScreen,
     SessionSpec,
     generate_session,
     render_gopro_clip,
 )
-from server.pipeline.video import probe_chapters, session_gopro_files
-from shared.topics import SYNC_IMAGE
 
 PI_EXPOSURE = (0.003, 0.003, "test")
 GP_EXPOSURE = (1 / 240, 1 / 240, "test")

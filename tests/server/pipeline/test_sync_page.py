@@ -10,8 +10,8 @@ import httpx
 import numpy as np
 import pytest
 
-from server.demo_support import start_server
 from server.pipeline.sync_detect import frame_id, make_detector
+from synth.live import start_server
 
 
 @pytest.fixture(scope="module")
