@@ -9,19 +9,23 @@ stream `<name>_index` (its nearest frame, index in that stream's time order) and
 
 from __future__ import annotations
 
-import io
 from pathlib import Path
 
 import numpy as np
-from pydantic import BaseModel
+from pydantic import BaseModel, TypeAdapter
 
-from server.pipeline.sync import SyncResult
-from server.pipeline.video import Chapter
+from server.pipeline.derived import (
+    EPISODE_FRAMES_DIR,
+    EPISODES_JSON,
+    derived_dir,
+    episode_frames_file,
+    save_npz,
+)
+from server.pipeline.stage import Stage, StageContext
+from server.pipeline.sync import SyncResult, read_sync, session_inputs
+from server.pipeline.video import Chapter, frame_times
 from shared.manifest import SessionManifest, write_atomic
 from shared.mcapio import ScanResult, iter_records, read_episode_events, session_segments
-
-EPISODES_JSON = "episodes.json"
-FRAMES_DIR = "episodes"
 
 
 class ChapterRange(BaseModel):
@@ -163,7 +167,7 @@ def build_episode(
         gopro_last_frame=last if has_frames else None,
         gopro_chapters=_chapter_ranges(chapters, first, last) if has_frames else [],
         streams=ranges,
-        frames_file=f"{FRAMES_DIR}/episode_{index:04d}.frames.npz" if has_frames else None,
+        frames_file=episode_frames_file(index) if has_frames else None,
     )
     return record, table
 
@@ -176,18 +180,46 @@ def run_episodes(
     gopro_times: np.ndarray,
 ) -> list[EpisodeRecord]:
     """Write `derived/episodes.json` and the per-episode frame tables."""
-    raw, derived = Path(session_dir) / "raw", Path(session_dir) / "derived"
+    raw, derived = Path(session_dir) / "raw", derived_dir(session_dir)
     streams = stream_times(raw, {s.name: s.topic for s in manifest.streams})
     end_ns = max((int(t[-1]) for t in streams.values() if len(t)), default=0)
     records = []
-    (derived / FRAMES_DIR).mkdir(parents=True, exist_ok=True)
+    (derived / EPISODE_FRAMES_DIR).mkdir(parents=True, exist_ok=True)
     for span in episode_spans(raw, manifest, end_ns):
         record, table = build_episode(span, sync, gopro_times, chapters, streams)
         if table is not None:
-            buf = io.BytesIO()
-            np.savez(buf, **table)
-            write_atomic(derived / record.frames_file, buf.getvalue())
+            save_npz(derived / record.frames_file, **table)
         records.append(record)
     body = "[\n" + ",\n".join(r.model_dump_json(indent=2) for r in records) + "\n]\n"
     write_atomic(derived / EPISODES_JSON, body.encode())
     return records
+
+
+def read_episodes(session_dir: Path) -> list[EpisodeRecord]:
+    """`derived/episodes.json`, or [] when there is none."""
+    path = derived_dir(session_dir) / EPISODES_JSON
+    if not path.exists():
+        return []
+    return TypeAdapter(list[EpisodeRecord]).validate_json(path.read_bytes())
+
+
+# --- stage declaration -------------------------------------------------------------------
+
+
+def _run(ctx: StageContext) -> str:
+    ctx.progress(0.0, "mapping button events")
+    chapters = ctx.chapters
+    sync = read_sync(ctx.session_dir)
+    records = run_episodes(ctx.session_dir, ctx.manifest, sync, chapters, frame_times(chapters))
+    return f"{sum(r.valid for r in records)} of {len(records)} aligned"
+
+
+STAGE = Stage(
+    name="episodes",
+    version=1,
+    run=_run,
+    inputs=session_inputs,
+    outputs=(EPISODES_JSON, EPISODE_FRAMES_DIR),
+    needs=("sync",),
+    description="button events in GoPro time, frame ranges, nearest Pi frame per GoPro frame",
+)

@@ -30,11 +30,13 @@ import numpy as np
 import yaml
 from pydantic import BaseModel
 
+from server.pipeline.derived import GRIPPER_WIDTH_JSON as WIDTH_JSON
+from server.pipeline.derived import GRIPPER_WIDTH_NPZ as WIDTH_NPZ
+from server.pipeline.episodes import read_episodes
+from server.pipeline.stage import Stage, StageContext, StageSkipped
 from server.pipeline.video import Chapter, iter_gray_frames, probe_chapters
 from shared.manifest import write_atomic
 
-WIDTH_NPZ = "gripper_width.npz"
-WIDTH_JSON = "gripper_width.json"
 ARUCO_CONFIG = "aruco_config.yaml"
 INTRINSICS = "gopro_intrinsics.json"
 RANGE = "gripper_range.json"
@@ -278,3 +280,43 @@ def run_gripper(
 
 def describe(s: GripperSummary) -> str:
     return f"width in {s.detection_rate:.0%} of {s.frames} frames"
+
+
+# --- stage declaration -------------------------------------------------------------------
+
+
+def _config(ctx: StageContext) -> GripperConfig:
+    try:
+        config = find_config(ctx.session_dir)
+    except GripperError as exc:
+        raise StageSkipped(str(exc)) from exc
+    if config is None:
+        raise StageSkipped("no gripper config (raw/gripper/ or <data root>/config/gripper/)")
+    return config
+
+
+def _inputs(ctx: StageContext) -> list[Path]:
+    return [*ctx.gopro_files, *_config(ctx).files()]
+
+
+def _run(ctx: StageContext) -> str:
+    """Widths over the episodes' GoPro frames (the only frames a dataset uses)."""
+    spans = [(e.gopro_start_s, e.gopro_stop_s) for e in read_episodes(ctx.session_dir)]
+    if not spans:
+        raise StageSkipped("no episodes to measure")
+    ctx.progress(0.0, "finger markers")
+    try:
+        return describe(run_gripper(ctx.chapters, _config(ctx), ctx.derived, spans))
+    except GripperError as exc:
+        raise StageSkipped(str(exc)) from exc
+
+
+STAGE = Stage(
+    name="gripper",
+    version=1,
+    run=_run,
+    inputs=_inputs,
+    outputs=(WIDTH_NPZ, WIDTH_JSON),
+    needs=("episodes",),
+    description="gripper width from the finger markers, over the episodes' frames",
+)

@@ -11,23 +11,20 @@ times are spread over each GPMF payload, see `orientation_samples`).
 
 from __future__ import annotations
 
-import io
 import sys
 from pathlib import Path
 
 import numpy as np
 from pydantic import BaseModel
 
+from server.pipeline.derived import IMU_JSON, IMU_NPZ, save_model, save_npz
+from server.pipeline.stage import Stage, StageContext, StageSkipped
 from server.pipeline.video import Chapter
-from shared.manifest import write_atomic
 
 try:
     import telemetry_parser
 except ImportError:  # no build for this Python (0.3 has wheels up to 3.12): stage skipped
     telemetry_parser = None
-
-IMU_NPZ = "gopro_imu.npz"
-IMU_JSON = "gopro_imu.json"
 
 
 class ImuError(ValueError):
@@ -134,9 +131,34 @@ def run_imu(chapters: list[Chapter], derived: Path) -> ImuSummary:
         camera=model,
         chapters=len(chapters),
     )
-    buf = io.BytesIO()
-    np.savez(buf, **data)
-    derived.mkdir(parents=True, exist_ok=True)
-    write_atomic(derived / IMU_NPZ, buf.getvalue())
-    write_atomic(derived / IMU_JSON, summary.model_dump_json(indent=2).encode())
+    save_npz(derived / IMU_NPZ, **data)
+    save_model(derived / IMU_JSON, summary)
     return summary
+
+
+# --- stage declaration -------------------------------------------------------------------
+
+
+def _inputs(ctx: StageContext) -> list[Path]:
+    if not ctx.gopro_files:
+        raise StageSkipped("no GoPro video in raw/gopro")
+    return list(ctx.gopro_files)
+
+
+def _run(ctx: StageContext) -> str:
+    ctx.progress(0.0, "reading GPMF telemetry")
+    try:
+        s = run_imu(ctx.chapters, ctx.derived)
+    except ImuError as exc:
+        raise StageSkipped(str(exc)) from exc
+    return f"{s.samples} samples at {s.rate_hz:.0f} Hz"
+
+
+STAGE = Stage(
+    name="imu",
+    version=1,
+    run=_run,
+    inputs=_inputs,
+    outputs=(IMU_NPZ, IMU_JSON),
+    description="GoPro accelerometer, gyroscope and orientation (GPMF) in video time",
+)

@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
 
+from server.pipeline.derived import DERIVED_DIR
 from shared.manifest import SessionManifest, read_manifest
 
 
@@ -40,6 +41,9 @@ class StageContext:
 
     session_dir: Path
     progress: Progress = field(default=lambda fraction, message: None)
+    # stage name -> why it left no outputs in this run (skipped, refused, not registered),
+    # for the stages this one uses: a rule that needs their files can say why they are absent
+    absent: dict[str, str] = field(default_factory=dict)
 
     @property
     def raw(self) -> Path:
@@ -47,7 +51,7 @@ class StageContext:
 
     @property
     def derived(self) -> Path:
-        return self.session_dir / "derived"
+        return self.session_dir / DERIVED_DIR
 
     @property
     def data_root(self) -> Path:
@@ -57,6 +61,26 @@ class StageContext:
     @cached_property
     def manifest(self) -> SessionManifest:
         return read_manifest(self.raw)
+
+    @cached_property
+    def gopro_files(self) -> list[Path]:
+        """The chapters of the session's GoPro recording (raw/gopro/), in order."""
+        from server.pipeline.video import session_gopro_files
+
+        return session_gopro_files(self.raw)
+
+    @cached_property
+    def chapters(self):
+        """`gopro_files` probed (`server.pipeline.video.Chapter`); an unreadable or missing
+        video refuses the stage asking for it."""
+        from server.pipeline.video import VideoError, probe_chapters
+
+        if not self.gopro_files:
+            raise StageRefused("no GoPro video in raw/gopro: nothing to align")
+        try:
+            return probe_chapters(self.gopro_files)
+        except VideoError as exc:
+            raise StageRefused(str(exc)) from exc
 
 
 @dataclass(frozen=True)

@@ -1,8 +1,8 @@
 """Pipeline stage `sync`: the GoPro-to-session clock mapping, written to `derived/sync.json`.
 
-session time (ns) = offset_ns + scale * gopro_video_seconds * 1e9 (DESIGN.md, "Contract:
-server data root and processing outputs"). With sync phases at the start and the end of a
-session the scale (drift) is estimated; with one phase it is 1 and `drift_known` is false.
+session time (ns) = offset_ns + scale * gopro_video_seconds * 1e9 (docs/pipeline.md). With
+sync phases at the start and the end of a session the scale (drift) is estimated; with one
+phase it is 1 and `drift_known` is false.
 See `sync_fit` for how the marker changes constrain the mapping.
 """
 
@@ -14,11 +14,20 @@ import numpy as np
 from pydantic import BaseModel, Field
 
 from server.pipeline import sync_fit
+from server.pipeline.derived import SYNC_JSON, derived_dir, save_model
 from server.pipeline.imu import gopro_shutter_s
+from server.pipeline.stage import Stage, StageContext, StageRefused
 from server.pipeline.sync_detect import NO_ID, FrameIds, detect_gopro, detect_sync_camera
 from server.pipeline.sync_fit import Changes, FitError, Matches
-from server.pipeline.video import Chapter, probe_chapters, session_gopro_files, tagged_shutter_s
-from shared.manifest import SessionManifest, read_manifest, write_atomic
+from server.pipeline.video import (
+    Chapter,
+    VideoError,
+    probe_chapters,
+    session_gopro_files,
+    tagged_shutter_s,
+)
+from shared.manifest import SessionManifest, read_manifest
+from shared.mcapio import session_segments
 from shared.topics import SYNC_IMAGE
 
 MIN_MATCHES = 20  # matched changes needed at all
@@ -31,7 +40,6 @@ PLAUSIBLE_DRIFT_PPM = 100.0  # GoPro clocks: users report ~40 ppm
 BAD_INTERVAL_S = 0.002  # a frame interval this far from a whole number of periods is bad
 MAX_BAD_INTERVALS = 0.2
 MAX_UNCERTAINTY_MS = 8.0  # posterior sd of the aligned time beyond which the fit is refused
-SYNC_JSON = "sync.json"
 
 
 class SyncError(ValueError):
@@ -61,15 +69,15 @@ class CameraSummary(BaseModel):
     exposure_source: str
 
 
-class SyncResult(BaseModel):
-    format: str = "vitamin.sync/1"
+class SyncFit(BaseModel):
+    """The mapping and how far to trust it: what the report, the page and `process --json`
+    show. `sync.json` holds a `SyncResult`, which adds the evidence."""
+
     scale: float
     offset_ns: int
     drift_ppm: float
     drift_known: bool
     n_matches: int
-    n_seen_both: int = Field(description="sync-camera changes with a same-ids GoPro change")
-    n_rejected: int = Field(description="of those, how many contradict the mapping")
     residual_rms_ms: float
     residual_max_ms: float
     feasible_width_ms: float = Field(
@@ -84,10 +92,21 @@ class SyncResult(BaseModel):
         description="with one sync phase: the error an undetected drift of PLAUSIBLE_DRIFT_PPM "
         "adds at the GoPro frame furthest from the phase (None when the drift is estimated)",
     )
+    windows: list[SyncWindow] = Field(description="the sync phases the fit used")
+
+    @classmethod
+    def of(cls, result: SyncFit) -> SyncFit:
+        """The fit part of a `SyncResult`."""
+        return cls.model_validate(result.model_dump(include=set(cls.model_fields)))
+
+
+class SyncResult(SyncFit):
+    format: str = "vitamin.sync/1"
+    n_seen_both: int = Field(description="sync-camera changes with a same-ids GoPro change")
+    n_rejected: int = Field(description="of those, how many contradict the mapping")
     margin_ms: float = Field(
         description="largest possible smallest margin inside every bracket (< 0: jitter)"
     )
-    windows: list[SyncWindow]
     warnings: list[str] = Field(default_factory=list)
     residuals: list[SyncResidual]
     sync_camera: CameraSummary
@@ -153,14 +172,12 @@ def run_sync(session_dir: Path) -> SyncResult:
     end_s = chapters[-1].start_s + chapters[-1].duration_s
     result = align(pi_frames, gp_frames, pi_exposure, gp_exposure, end_s)
     result.gopro_files = [p.name for p in paths]
-    out = Path(session_dir) / "derived"
-    out.mkdir(parents=True, exist_ok=True)
-    write_atomic(out / SYNC_JSON, result.model_dump_json(indent=2).encode())
+    save_model(derived_dir(session_dir) / SYNC_JSON, result)
     return result
 
 
 def read_sync(session_dir: Path) -> SyncResult:
-    path = Path(session_dir) / "derived" / SYNC_JSON
+    path = derived_dir(session_dir) / SYNC_JSON
     return SyncResult.model_validate_json(path.read_bytes())
 
 
@@ -355,3 +372,35 @@ def _result(
         gopro_files=[],
         **fields,
     )
+
+
+# --- stage declaration -------------------------------------------------------------------
+
+
+def session_inputs(ctx: StageContext) -> list[Path]:
+    """The Pi's manifest and segments and the GoPro chapters (a stage that reads both)."""
+    try:
+        ctx.manifest  # noqa: B018 (a session that cannot be read is refused here)
+    except (OSError, ValueError) as exc:
+        raise StageRefused(f"cannot read session {ctx.session_dir.name}: {exc}") from exc
+    ctx.chapters  # noqa: B018 (refuses without a readable GoPro video)
+    return [ctx.raw / "session.json", *session_segments(ctx.raw), *ctx.gopro_files]
+
+
+def _run(ctx: StageContext) -> str:
+    ctx.progress(0.0, "detecting markers")
+    try:
+        r = run_sync(ctx.session_dir)
+    except (SyncError, VideoError) as exc:
+        raise StageRefused(str(exc)) from exc
+    return f"{r.n_matches} matched changes, uncertainty {r.uncertainty_ms:.2f} ms"
+
+
+STAGE = Stage(
+    name="sync",
+    version=2,
+    run=_run,
+    inputs=session_inputs,
+    outputs=(SYNC_JSON,),
+    description="GoPro-to-session clock mapping from the /sync markers both cameras filmed",
+)
