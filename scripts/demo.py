@@ -29,7 +29,7 @@ from rich.table import Table
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from server.pipeline.gripper import WIDTH_NPZ as GRIPPER_WIDTH_NPZ  # noqa: E402
+from server.pipeline.derived import GRIPPER_WIDTH_NPZ  # noqa: E402
 from server.pipeline.process import process_session, render_summary_text  # noqa: E402
 from shared.clock import ns_from_datetime  # noqa: E402
 from synth.gopro_session import (  # noqa: E402

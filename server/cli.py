@@ -130,14 +130,24 @@ def import_(
 @app.command()
 def process(
     session_id: str = typer.Argument(...),
+    stage: list[str] = typer.Option(
+        [], "--stage", help="run only this stage and what it needs (repeatable)"
+    ),
+    force: bool = typer.Option(False, "--force", help="run the stages even when current"),
     json_out: bool = typer.Option(False, "--json", help="print the summary as JSON"),
     data: Path | None = DataOpt,
 ) -> None:
-    """Align and cut one session now, in this process (the job the server queues)."""
+    """Run the processing stages of one session now, in this process (the job the server
+    queues): only what is stale, unless --force."""
     from server.storage import DataRoot, StorageError
 
     try:
-        from server.pipeline.process import process_session, render_summary_text
+        from server.pipeline.process import (
+            ProcessingError,
+            StageGraphError,
+            process_session,
+            render_summary_text,
+        )
     except ImportError as exc:
         _fail(f"processing is not available: {exc}")
     try:
@@ -146,15 +156,28 @@ def process(
         _fail(str(exc))
     if not session_dir.is_dir():
         _fail(f"no session {session_id} under {session_dir.parent}")
+
+    def show(summary) -> None:
+        typer.echo(summary.model_dump_json(indent=2) if json_out else render_summary_text(summary))
+
     with _progress() as progress:
         task = progress.add_task("process", total=1.0)
         try:
             summary = process_session(
-                session_dir, progress=lambda f, m: progress.update(task, completed=f, description=m)
+                session_dir,
+                progress=lambda f, m: progress.update(task, completed=f, description=m),
+                only=stage or None,
+                force=force,
             )
+        except ProcessingError as exc:
+            if exc.summary is not None:
+                show(exc.summary)
+            _fail(f"processing {session_id} failed: {exc}")
+        except StageGraphError as exc:
+            _fail(str(exc))
         except (RuntimeError, ValueError, OSError) as exc:
             _fail(f"processing {session_id} failed: {exc}")
-    typer.echo(summary.model_dump_json(indent=2) if json_out else render_summary_text(summary))
+    show(summary)
 
 
 @app.command("sync-video")

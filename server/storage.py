@@ -9,6 +9,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+from server.pipeline.derived import derived_dir
 from shared.manifest import MANIFEST_NAME, is_session_id
 
 
@@ -50,7 +51,7 @@ class DataRoot:
         return self.raw_dir(session_id) / "gopro"
 
     def derived_dir(self, session_id: str) -> Path:
-        return self.session_dir(session_id) / "derived"
+        return derived_dir(self.session_dir(session_id))
 
     def manifest_path(self, session_id: str) -> Path:
         return self.raw_dir(session_id) / MANIFEST_NAME

@@ -5,4 +5,6 @@ server/ only).
 - `synth.recorded`: a whole session recorded by the real recorder from synthetic cameras.
 - `synth.gopro_session`: session folders with a rendered GoPro clip and a known clock mapping.
 - `synth.live`: real servers in child processes, tokens, and quick session folders.
+- `synth.derived_files`: stage outputs (SLAM trajectory, slam.json, gripper detections)
+  written without running the stage.
 """

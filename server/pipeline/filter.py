@@ -19,7 +19,6 @@ Thresholds: UMI's defaults, overridden by `<data root>/config/filter.toml` (same
 
 from __future__ import annotations
 
-import csv
 import tomllib
 from pathlib import Path
 
@@ -35,6 +34,7 @@ from server.pipeline.derived import (
 )
 from server.pipeline.episodes import EpisodeRecord, read_episodes
 from server.pipeline.stage import Stage, StageContext, StageRefused
+from server.pipeline.trajectory import read_trajectory
 from shared.topics import TACTILE_LEFT_IMAGE, TACTILE_RIGHT_IMAGE
 
 CONFIG_FILE = "filter.toml"  # in <data root>/config/
@@ -136,19 +136,6 @@ def load_thresholds(data_root: Path) -> tuple[FilterThresholds, str]:
         raise ValueError(f"{path} is not a usable filter config: {exc}") from exc
 
 
-def read_trajectory(path: Path) -> dict[int, bool]:
-    """frame_idx -> lost, from UMI's `camera_trajectory.csv` (a frame with no row is lost)."""
-    out = {}
-    with open(path, newline="") as f:
-        for row in csv.DictReader(f):
-            try:
-                lost = row["is_lost"].strip().lower() in ("true", "1")
-                out[int(row["frame_idx"])] = lost
-            except (KeyError, ValueError, AttributeError) as exc:
-                raise ValueError(f"{path.name}: not UMI's trajectory columns ({exc})") from exc
-    return out
-
-
 class _Facts:
     """What the rules read, loaded once per session."""
 
@@ -228,9 +215,9 @@ def judge(e: EpisodeRecord, facts: _Facts, th: FilterThresholds) -> EpisodeVerdi
     """The verdict of one episode: every measure, and the first rule it breaks."""
     frames = 0 if e.gopro_first_frame is None else e.gopro_last_frame - e.gopro_first_frame + 1
     v = EpisodeVerdict(index=e.index, valid=False, reason="", frames=frames)
-    idx = range(e.gopro_first_frame or 0, (e.gopro_last_frame or -1) + 1)
     if facts.trajectory is not None:
-        v.lost_frames = sum(facts.trajectory.get(i, True) for i in idx)
+        first = e.gopro_first_frame or 0
+        v.lost_frames = facts.trajectory.lost_frames(first, first + frames - 1)
         v.tracked_frames = frames - v.lost_frames
     if facts.scale is not None:
         v.scale_source = facts.scale.of_episode(e.index)

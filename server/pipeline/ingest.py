@@ -13,12 +13,12 @@ import numpy as np
 import simplejpeg
 from pydantic import BaseModel, Field
 
+from server.pipeline.derived import INDEX_JSON, THUMBS_DIR
 from shared.manifest import SessionManifest, read_manifest
 from shared.mcapio import ScanResult, iter_records, read_episode_events, read_images
 
 log = logging.getLogger(__name__)
 
-INDEX_NAME = "index.json"
 THUMB_WIDTH = 240
 
 
@@ -77,7 +77,7 @@ def index_session(
         segments.append(_scan_segment(raw_dir / seg.file, by_topic, problems))
         if segments[-1].complete:
             events += len(read_episode_events(raw_dir / seg.file))
-    thumbs = derived_dir / "thumbs"
+    thumbs = derived_dir / THUMBS_DIR
     thumbs.mkdir(parents=True, exist_ok=True)
     streams = [_stream_index(s, by_topic[s.topic], thumbs) for s in manifest.streams]
     problems += [f"stream {s.name} has no frames" for s in streams if s.frames == 0]
@@ -90,7 +90,7 @@ def index_session(
         last_ns=max((s.last_ns for s in streams if s.last_ns), default=None),
         problems=problems + _episode_problems(manifest),
     )
-    (derived_dir / INDEX_NAME).write_text(index.model_dump_json(indent=2))
+    (derived_dir / INDEX_JSON).write_text(index.model_dump_json(indent=2))
     return index
 
 

@@ -5,41 +5,46 @@ from __future__ import annotations
 import json
 import re
 from pathlib import Path
-from typing import TypeVar
 
 import numpy as np
 from fastapi import APIRouter, Depends, Form, Request
 from fastapi.responses import FileResponse, HTMLResponse, RedirectResponse, Response
 from fastapi.staticfiles import StaticFiles
 from jinja2 import Environment, FileSystemLoader, select_autoescape
-from pydantic import BaseModel, ValidationError
+from pydantic import ValidationError
 
 from server.context import ServerContext, get_context
 from server.errors import NotFound, ServiceError
 from server.gopro import group_recordings
-from server.pipeline.gripper import WIDTH_JSON, WIDTH_NPZ, GripperSummary
-from server.pipeline.imu import IMU_JSON, ImuSummary
-from server.pipeline.ingest import INDEX_NAME, SessionIndex
+from server.pipeline.derived import (
+    EPISODES_JSON,
+    FILTER_JSON,
+    GRIPPER_WIDTH_JSON,
+    GRIPPER_WIDTH_NPZ,
+    IMU_JSON,
+    INDEX_JSON,
+    SLAM_TRAJECTORY_CSV,
+    SYNC_JSON,
+    THUMBS_DIR,
+    load_model,
+)
+from server.pipeline.filter import FilterResult, FilterStats
+from server.pipeline.gripper import GripperSummary
+from server.pipeline.imu import ImuSummary
+from server.pipeline.ingest import SessionIndex
+from server.pipeline.process import read_summary
+from server.pipeline.sync import SyncFit
+from server.pipeline.trajectory import Trajectory, read_trajectory
 from server.security import COOKIE_NAME, Principal, token_from_request, verify_token
 from server.sessions import FileView, SessionView, get_session, list_sessions, session_view
-from server.web.plots import line_svg
+from server.web.plots import Band, Series, chart_svg, line_svg
 from shared.manifest import SAFE_NAME_PATTERN, SessionId, read_manifest
 
 WEB_DIR = Path(__file__).resolve().parent
 router = APIRouter(include_in_schema=False)
 _env = Environment(loader=FileSystemLoader(WEB_DIR / "templates"), autoescape=select_autoescape())
 static = StaticFiles(directory=WEB_DIR / "static")
-BaseModelT = TypeVar("BaseModelT", bound=BaseModel)
-
-
-class SyncFit(BaseModel):
-    scale: float
-    offset_ns: int
-    drift_ppm: float
-    n_matches: int
-    residual_rms_ms: float
-    residual_max_ms: float
-    drift_known: bool | None = None
+MAX_PLOT_POINTS = 2000
 
 
 def _render(name: str, status: int = 200, **context) -> HTMLResponse:
@@ -94,7 +99,14 @@ def sessions_page(request: Request, ctx: ServerContext = Depends(get_context)) -
     user = _user(request, ctx)
     if user is None:
         return _sign_in_redirect()
-    return _render("sessions.html", user=user, sessions=list_sessions(ctx.catalog, user))
+    sessions = list_sessions(ctx.catalog, user)
+    stats = {
+        v.session_id: f.stats
+        for v in sessions
+        if (f := load_model(ctx.root.derived_dir(v.session_id) / FILTER_JSON, FilterResult))
+    }
+    total = FilterStats.total(list(stats.values())) if stats else None
+    return _render("sessions.html", user=user, sessions=sessions, stats=stats, total=total)
 
 
 @router.get("/sessions/{session_id}")
@@ -110,7 +122,9 @@ def session_page(
     except ServiceError as exc:
         return _render("error.html", exc.status, user=user, message=exc.message)
     raw, derived = ctx.root.raw_dir(session_id), ctx.root.derived_dir(session_id)
-    index = _model(derived / INDEX_NAME, SessionIndex)
+    index = load_model(derived / INDEX_JSON, SessionIndex)
+    episodes = _json_list(derived / EPISODES_JSON)
+    verdicts = load_model(derived / FILTER_JSON, FilterResult)
     return _render(
         "session.html",
         user=user,
@@ -120,9 +134,13 @@ def session_page(
         rate_plots=_rate_plots(index),
         recordings=_recordings(view),
         sync=_sync(derived),
-        episodes_derived=_json_list(derived / "episodes.json"),
+        episodes_derived=episodes,
+        filter=verdicts,
+        verdicts={v.index: v for v in verdicts.episodes} if verdicts else {},
+        trajectory=_trajectory(derived, episodes or [], verdicts),
         gripper=_gripper(derived),
-        imu=_model(derived / IMU_JSON, ImuSummary),
+        imu=load_model(derived / IMU_JSON, ImuSummary),
+        process=read_summary(ctx.root.session_dir(session_id)),
     )
 
 
@@ -136,7 +154,7 @@ def thumbnail(
         return Response(status_code=401)
     if not name.endswith(".jpg") or not re.fullmatch(SAFE_NAME_PATTERN, stem):
         raise NotFound(f"no thumbnail {name!r}")
-    path = ctx.root.derived_dir(session_id) / "thumbs" / name
+    path = ctx.root.derived_dir(session_id) / THUMBS_DIR / name
     if not path.is_file():
         raise NotFound(f"no thumbnail {name!r}")
     return FileResponse(path, media_type="image/jpeg")
@@ -166,7 +184,7 @@ def _recordings(view: SessionView) -> list[list[FileView]]:
 
 def _sync(derived: Path) -> dict | None:
     try:
-        data = json.loads((derived / "sync.json").read_bytes())
+        data = json.loads((derived / SYNC_JSON).read_bytes())
         fit = SyncFit.model_validate(data)
     except (OSError, ValueError, ValidationError):
         return None
@@ -180,11 +198,11 @@ def _sync(derived: Path) -> dict | None:
 
 
 def _gripper(derived: Path) -> dict | None:
-    summary = _model(derived / WIDTH_JSON, GripperSummary)
+    summary = load_model(derived / GRIPPER_WIDTH_JSON, GripperSummary)
     if summary is None:
         return None
     try:
-        with np.load(derived / WIDTH_NPZ) as data:
+        with np.load(derived / GRIPPER_WIDTH_NPZ) as data:
             points = [
                 (float(t), float(w) * 1e3)
                 for t, w in zip(data["t_s"], data["width_interp_m"], strict=True)
@@ -196,11 +214,68 @@ def _gripper(derived: Path) -> dict | None:
     return {"summary": summary, "plot": plot}
 
 
-def _model(path: Path, model: type[BaseModelT]) -> BaseModelT | None:
+def _trajectory(derived: Path, episodes: list[dict], verdicts: FilterResult | None) -> dict | None:
+    """Top view (x-y) and height over time of the SLAM trajectory: tracked in blue, lost
+    stretches in red, episodes marked (green valid, orange invalid by the filter)."""
     try:
-        return model.model_validate_json(path.read_bytes())
-    except (OSError, ValidationError):
+        traj = read_trajectory(derived / SLAM_TRAJECTORY_CSV)
+    except (OSError, ValueError):
         return None
+    if len(traj.frame_idx) == 0:
+        return None
+    step = max(1, len(traj.frame_idx) // MAX_PLOT_POINTS)
+    keep = np.arange(0, len(traj.frame_idx), step)
+    broken = traj.lost[keep] | (np.diff(traj.frame_idx[keep], prepend=traj.frame_idx[0]) > step)
+    xyz, t = traj.xyz[keep], traj.t_s[keep]
+    top = [None if b else (float(p[0]), float(p[1])) for p, b in zip(xyz, broken, strict=True)]
+    height = [
+        None if b else (float(ti), float(p[2])) for ti, p, b in zip(t, xyz, broken, strict=True)
+    ]
+    valid = {v.index: v.valid for v in verdicts.episodes} if verdicts else {}
+    bands = [Band(a, b, "#d62728") for a, b in _lost_stretches(traj)]
+    marks, overlays = [], []
+    for e in episodes:
+        first, last = e.get("gopro_first_frame"), e.get("gopro_last_frame")
+        if first is None or last is None:
+            continue
+        colour = "#2ca02c" if valid.get(e.get("index")) else "#ff7f0e"
+        bands.append(Band(e["gopro_start_s"], e["gopro_stop_s"], colour, f"#{e.get('index')}"))
+        inside = (traj.frame_idx >= first) & (traj.frame_idx <= last) & ~traj.lost
+        pts = traj.xyz[inside][:: max(1, int(inside.sum()) // 500)]
+        if len(pts):
+            overlays.append(Series([(float(x), float(y)) for x, y, _ in pts], colour, 2.5))
+            marks.append((float(pts[0][0]), float(pts[0][1]), f"#{e.get('index')}"))
+    legend = [("#d62728", "lost"), ("#2ca02c", "valid episode"), ("#ff7f0e", "invalid episode")]
+    return {
+        "frames": len(traj.frame_idx),
+        "tracked": int((~traj.lost).sum()),
+        "top": chart_svg(
+            [Series(top, label="tracked"), *overlays],
+            marks=marks,
+            height=320,
+            x_label="x m",
+            y_label="top view (y m)",
+            equal_aspect=True,
+        ),
+        "height": chart_svg(
+            [Series(height, label="tracked")],
+            bands=bands,
+            x_label="GoPro s",
+            y_label="height z m",
+            legend=legend,
+        ),
+    }
+
+
+def _lost_stretches(traj: Trajectory) -> list[tuple[float, float]]:
+    """(start s, stop s) of each run of lost frames (is_lost, or no row: the time of a
+    missing row is interpolated from its neighbours' frame index)."""
+    frames = np.arange(traj.frame_idx[0], traj.frame_idx[-1] + 2)
+    t = np.interp(frames, traj.frame_idx, traj.t_s) if len(traj.t_s) > 1 else frames * 0.0
+    tracked = np.zeros(len(frames) - 1, bool)
+    tracked[traj.frame_idx[~traj.lost] - traj.frame_idx[0]] = True
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], (~tracked).astype(np.int8), [0]])))
+    return [(float(t[a]), float(t[b])) for a, b in edges.reshape(-1, 2)]
 
 
 def _json_list(path: Path) -> list[dict] | None:

@@ -22,7 +22,11 @@ SYNC = {
     "residual_rms_ms": 0.81,
     "residual_max_ms": 2.47,
     "drift_known": True,
-    "windows": [[0.0, 20.0]],
+    "feasible_width_ms": 1.9,
+    "uncertainty_ms": 0.4,
+    "windows": [
+        {"start_ns": 1, "stop_ns": 2, "gopro_start_s": 0.0, "gopro_stop_s": 20.0, "n_matches": 314}
+    ],
     "residuals": [{"t_s": 0.5 * i, "residual_ms": (-1) ** i * 0.3 * (i % 5)} for i in range(60)],
 }
 EPISODES = [
