@@ -190,3 +190,34 @@ def test_gripper_config_of_the_data_root_is_an_input_of_the_stage(processed, tmp
     )
     changed = process_session(copy)  # a new config is a new input: measured again
     assert {r.name: r.status for r in changed.stages}["gripper"] == "ran"
+
+
+def test_a_refused_resync_removes_the_widths_measured_on_the_old_alignment(
+    processed, tmp_path, shared_data
+):
+    """Issue 10: the gripper widths (and the filter verdicts) depend on the episode spans;
+    a re-sync that is refused must not leave them behind."""
+    session_dir, _, _ = processed
+    copy = tmp_path / "sessions" / session_dir.name
+    shutil.copytree(session_dir, copy)
+    config = copy / "raw" / "gripper"
+    config.mkdir()
+    shutil.copy(shared_data / "umi" / "aruco_config.yaml", config / "aruco_config.yaml")
+    shutil.copy(
+        shared_data / "umi" / "gopro_intrinsics_2_7k.json", config / "gopro_intrinsics.json"
+    )
+    process_session(copy)
+    derived = copy / "derived"
+    assert (derived / "gripper_width.npz").exists() and (derived / "filter.json").exists()
+    for clip in (copy / "raw" / "gopro").iterdir():
+        clip.write_bytes(b"not a video")
+    with pytest.raises(ProcessingError, match="not a readable video"):
+        process_session(copy)
+    assert not (derived / "gripper_width.npz").exists()
+    assert not (derived / "gripper_width.json").exists()
+    left = sorted(p.name for p in derived.iterdir())
+    assert left == [".stamps.json", "process.json"], left
+    assert json.loads((derived / ".stamps.json").read_text())["stages"] == {}
+    report = {r["name"]: r for r in json.loads((derived / "process.json").read_text())["stages"]}
+    assert report["gripper"]["status"] == "blocked"
+    assert report["gripper"]["detail"].startswith("sync refused: ")
