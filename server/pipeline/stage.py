@@ -2,15 +2,16 @@
 
 A stage is one module under `server/pipeline/` that defines `STAGE = Stage(...)` and is
 listed once in `server.pipeline.registry.STAGES`. The runner (`server.pipeline.process`)
-orders the stages by `needs`, runs those whose input stamps changed, and removes a stage's
-outputs when it is skipped or refused (everything that needs it becomes stale).
+orders the stages by `needs` and `uses`, runs those whose input stamps changed, and removes
+a stage's outputs when it is skipped or refused, and those of everything that needs it.
 
-A stage's `run` returns a one-line detail for the report, or raises:
+A stage's `inputs` and `run` may raise; `run` returns a one-line detail for the report:
 - `StageSkipped("reason")`: the stage does not apply to this session (no IMU track, no
   gripper config). Stages that `need` it are skipped too; stages that only `use` it run
-  without it.
+  without it (`StageContext.absent` says why it is missing).
 - `StageRefused("reason")`: the stage should apply but cannot (no sync phase, a SLAM crash).
-  Stages that `need` it are not run; `process` reports the refusal.
+  Stages that `need` it are blocked; `process` writes its report, then fails with the
+  reason.
 """
 
 from __future__ import annotations
