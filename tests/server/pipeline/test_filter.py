@@ -120,6 +120,22 @@ def test_missing_slam_and_gripper_outputs_say_why(session):
     )
 
 
+def test_unreadable_stage_outputs_refuse_with_the_file_and_the_fault(session):
+    csv = session / "derived" / "slam" / "camera_trajectory.csv"
+    csv.write_text("frame,t\n1,2\n")  # not UMI's columns
+    with pytest.raises(StageRefused, match="camera_trajectory.csv is unreadable: .*no column"):
+        run_filter(StageContext(session))
+    write_camera_trajectory(csv, 1600, FPS)
+    text = csv.read_text().splitlines()
+    csv.write_text("\n".join([*text[:5], "7,0.1,2,False,False,x,0,0,0,0,0,1"]) + "\n")
+    with pytest.raises(StageRefused, match="line 6: could not convert string to float: 'x'"):
+        run_filter(StageContext(session))
+    write_camera_trajectory(csv, 1600, FPS)
+    np.savez(session / "derived" / "gripper_width.npz", t_s=np.zeros(3))  # no `detected`
+    with pytest.raises(StageRefused, match="gripper_width.npz is unreadable"):
+        run_filter(StageContext(session))
+
+
 def test_stats_sum_over_sessions():
     a = FilterStats(raw=4, valid=2, mean_length_frames=100, mean_valid_length_frames=150)
     b = FilterStats(raw=1, valid=1, mean_length_frames=50, mean_valid_length_frames=50)
