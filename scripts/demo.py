@@ -29,7 +29,7 @@ from rich.table import Table
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from server.pipeline.derived import GRIPPER_WIDTH_NPZ  # noqa: E402
+from server.pipeline.derived import GRIPPER_WIDTH_NPZ, derived_dir  # noqa: E402
 from server.pipeline.process import process_session, render_summary_text  # noqa: E402
 from shared.clock import ns_from_datetime  # noqa: E402
 from synth.gopro_session import (  # noqa: E402
@@ -198,9 +198,9 @@ def wait_for_processing(console: Console, demo: UploadDemo, session: SyntheticSe
     summary = process_session(OUT / "server" / "sessions" / sid)
     console.print(render_summary_text(summary))
     truth = compare_with_truth(console, session, summary.sync)
-    compare_widths(console, session, truth, OUT / "server" / "sessions" / sid / "derived")
+    compare_widths(console, session, truth, derived_dir(OUT / "server" / "sessions" / sid))
     console.print(f"\nSee it on the web page: {demo.session_urls[0]}")
-    console.print(f"Outputs: {OUT / 'server' / 'sessions' / sid / 'derived'}")
+    console.print(f"Outputs: {derived_dir(OUT / 'server' / 'sessions' / sid)}")
 
 
 def compare_with_truth(console: Console, session: SyntheticSession, sync) -> GoproClock:
