@@ -147,7 +147,7 @@ def fisheye_for(intrinsics: dict, size: tuple[int, int]) -> Fisheye:
 
 
 def _detector(config: GripperConfig) -> cv2.aruco.ArucoDetector:
-    params = cv2.aruco.DetectorParameters()
+    params = cv2.aruco.DetectorParameters()  # corners refined here (refine_corners), not by ArUco
     return cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(config.dictionary), params)
 
 
@@ -162,21 +162,121 @@ def marker_positions(
     out: dict[int, np.ndarray] = {}
     if ids is None:
         return out
-    criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 30, 0.01)
     for marker_id, c in zip(ids.ravel().tolist(), corners, strict=True):
         size = config.size_of(marker_id)
         if size is None or marker_id not in (config.left_id, config.right_id):
             continue
-        pts = (c.reshape(4, 2) / scale).astype(np.float32)
-        pts = cv2.cornerSubPix(gray, pts.reshape(-1, 1, 2), (5, 5), (-1, -1), criteria)
-        tvec = _pose(pts.reshape(1, 4, 2), size, cam)
+        # a detection at `scale` maps back to full-resolution pixel centres like this
+        pts = (c.reshape(4, 2).astype(np.float64) + 0.5) / scale - 0.5
+        norm = refine_corners(gray, pts, cam)
+        tvec = None if norm is None else _pose(norm, size)
         if tvec is not None:
             out[marker_id] = tvec
     return out
 
 
-def _pose(corners: np.ndarray, size: float, cam: Fisheye) -> np.ndarray | None:
-    norm = cv2.fisheye.undistortPoints(corners.astype(np.float64), cam.K, cam.D)
+def refine_corners(
+    gray: np.ndarray, corners_px: np.ndarray, cam: Fisheye, iterations: int = 2
+) -> np.ndarray | None:
+    """The outer corners of a marker's black square, undistorted (normalized image
+    coordinates, 4 x 2), from straight lines fitted to its four edges; None if an edge is
+    not found.
+
+    Each edge is sampled at sub-pixel precision along its normal (where the profile crosses
+    half way from the black border to the white margin: unbiased for any symmetric blur),
+    the edge points are undistorted, and a line is fitted to them there, where the
+    square's edges are straight; the corners are the lines' intersections. A second pass
+    samples along the edges the first one found. Corner-based refinement (OpenCV's
+    cornerSubPix, ArUco's own modes) measured 0.5-2 px off on 50 px tags at 960x720 and
+    pulled inward, which shrinks the tag's depth and the width with it (see
+    docs/benchmarks.md, "Gripper width").
+    """
+    norm = _undistort(corners_px, cam)
+    image = gray.astype(np.float32)
+    for _ in range(iterations):
+        px = _distort(norm, cam)
+        module = float(np.mean(np.linalg.norm(px - np.roll(px, -1, 0), axis=1))) / 6
+        offsets = np.arange(-max(1.5, module / 2), max(1.5, module / 2) + 1e-9, EDGE_STEP_PX)
+        centre = px.mean(0)
+        lines = []
+        for k in range(4):
+            found = _edge_points(image, norm[k], norm[(k + 1) % 4], centre, offsets, cam)
+            if found is None:
+                return None
+            lines.append(_fit_line(_undistort(found, cam)))
+        norm = np.array([_intersect(lines[k - 1], lines[k]) for k in range(4)])
+    return norm
+
+
+EDGE_SAMPLES = 16  # points per edge, spread over its middle 76 % (away from the corners)
+EDGE_STEP_PX = 0.2  # profile sampling step along the edge normal
+
+
+def _edge_points(
+    image: np.ndarray,
+    a: np.ndarray,
+    b: np.ndarray,
+    centre: np.ndarray,
+    offsets: np.ndarray,
+    cam: Fisheye,
+) -> np.ndarray | None:
+    """Sub-pixel points (pixels) of the edge from undistorted corner a to b, or None."""
+    base = a + np.linspace(0.12, 0.88, EDGE_SAMPLES)[:, None] * (b - a)
+    eps = (b - a) * 1e-3
+    p0 = _distort(base, cam)  # on the edge as the lens curves it
+    tangent = _distort(base + eps, cam) - _distort(base - eps, cam)
+    tangent /= np.linalg.norm(tangent, axis=1, keepdims=True)
+    normal = np.stack([tangent[:, 1], -tangent[:, 0]], 1)
+    normal *= np.sign(((p0 - centre) * normal).sum(1, keepdims=True))  # pointing outward
+    pts = (p0[:, None, :] + offsets[None, :, None] * normal[:, None, :]).astype(np.float32)
+    profiles = cv2.remap(image, pts[..., 0], pts[..., 1], cv2.INTER_LINEAR)
+    edge = _half_way(profiles, offsets)
+    ok = np.isfinite(edge)
+    if ok.sum() < EDGE_SAMPLES // 2:
+        return None
+    return p0[ok] + edge[ok, None] * normal[ok]
+
+
+def _half_way(profiles: np.ndarray, offsets: np.ndarray, contrast: float = 20.0) -> np.ndarray:
+    """Offset where each profile (dark inside -> bright outside) first crosses half way
+    between its ends; NaN where the contrast is too low or there is no crossing."""
+    n = max(2, len(offsets) // 5)
+    dark, bright = profiles[:, :n].mean(1), profiles[:, -n:].mean(1)
+    level = (dark + bright) / 2
+    first = np.argmax(profiles >= level[:, None], axis=1)
+    i0 = np.clip(first - 1, 0, len(offsets) - 2)
+    rows = np.arange(len(profiles))
+    v0, v1 = profiles[rows, i0], profiles[rows, i0 + 1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        frac = (level - v0) / (v1 - v0)
+    edge = offsets[i0] + frac * (offsets[1] - offsets[0])
+    bad = (bright - dark < contrast) | (first == 0) | ~((frac >= 0) & (frac <= 1))
+    return np.where(bad, np.nan, edge)
+
+
+def _fit_line(points: np.ndarray) -> tuple[np.ndarray, float]:
+    """Total least squares line n . p = d through 2-D points."""
+    c = points.mean(0)
+    n = np.linalg.svd(points - c)[2][1]
+    return n, float(n @ c)
+
+
+def _intersect(l1: tuple[np.ndarray, float], l2: tuple[np.ndarray, float]) -> np.ndarray:
+    return np.linalg.solve(np.array([l1[0], l2[0]]), np.array([l1[1], l2[1]]))
+
+
+def _undistort(px: np.ndarray, cam: Fisheye) -> np.ndarray:
+    pts = np.asarray(px, np.float64).reshape(-1, 1, 2)
+    return cv2.fisheye.undistortPoints(pts, cam.K, cam.D).reshape(-1, 2)
+
+
+def _distort(norm: np.ndarray, cam: Fisheye) -> np.ndarray:
+    pts = np.asarray(norm, np.float64).reshape(-1, 1, 2)
+    return cv2.fisheye.distortPoints(pts, cam.K, cam.D).reshape(-1, 2)
+
+
+def _pose(norm: np.ndarray, size: float) -> np.ndarray | None:
+    """tvec of a square marker of side `size` from its undistorted corners (IPPE square)."""
     s = size / 2
     obj = np.array([[-s, s, 0], [s, s, 0], [s, -s, 0], [-s, -s, 0]], np.float64)
     ok, _, tvec = cv2.solvePnP(
