@@ -8,8 +8,8 @@ tag cell it lands in. So cell edges are exact on the sensor, curved by the lens 
 would be, and no homography or OpenCV projection is involved. Frames are area-downsampled,
 blurred like a lens, given sensor noise and compressed with H.264 at a GoPro-like bitrate.
 
-The tags are UMI's finger tags (DICT_4X4_50 ids 0 and 1, 16 mm black square, one module
-of white margin on a dark finger), symmetric about the camera's axis (UMI's width rule),
+The tags are UMI's finger tags (DICT_4X4_50 ids 0 and 1, 16 mm black square, a white
+margin of 0.75-2 modules on a dark finger), symmetric about the camera's axis (UMI's width rule),
 at depths around UMI's nominal 0.072 m, tilted a little, low in the view down to near the
 image's lower edge. The true width is the x distance of the two tag centres.
 """
@@ -98,6 +98,7 @@ class Tag:
     marker_id: int
     centre: np.ndarray
     rotation: np.ndarray
+    margin: float = 1.0  # white margin around the black square, in modules
 
 
 @dataclass(frozen=True)
@@ -117,12 +118,10 @@ def rotation(tilt_x_deg: float, tilt_y_deg: float, roll_deg: float = 0.0) -> np.
 
 @lru_cache(maxsize=8)
 def tag_cells(marker_id: int) -> np.ndarray:
-    """The tag as 8 x 8 cells: one module of white margin around the 6 x 6 marker."""
+    """The marker as 6 x 6 cells (black border, 4 x 4 bits) of grey levels."""
     dictionary = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50)
     marker = cv2.aruco.generateImageMarker(dictionary, marker_id, 6, borderBits=1)
-    cells = np.full((8, 8), PAPER)
-    cells[1:7, 1:7] = np.where(marker > 127, PAPER, INK)
-    return cells
+    return np.where(marker > 127, PAPER, INK)
 
 
 def finger_frames(
@@ -133,9 +132,11 @@ def finger_frames(
     y_m: tuple[float, float] = (0.02, 0.11),
     z_m: tuple[float, float] = (0.066, 0.078),
     tilt_deg: float = 15.0,
+    margin_modules: tuple[float, float] = (0.75, 2.0),
 ) -> list[FingerFrame]:
     """`n` gripper poses: widths spread over the range, heights from near the centre to near
-    the lower edge of the view, depths within UMI's depth filter, random tilts."""
+    the lower edge of the view, depths within UMI's depth filter, random tilts and white
+    margins (how the tags were cut out)."""
     rng = np.random.default_rng(seed)
     widths = rng.permutation(np.linspace(*widths_m, n))
     frames = []
@@ -145,7 +146,8 @@ def finger_frames(
         for marker_id, sign in zip(TAG_IDS, (-1, 1), strict=True):
             tilt = rng.uniform(-tilt_deg, tilt_deg, 3) * (1, 1, 0.3)
             centre = np.array([sign * w / 2, y, z])
-            tags.append(Tag(marker_id, centre, rotation(*tilt)))
+            margin = rng.uniform(*margin_modules)
+            tags.append(Tag(marker_id, centre, rotation(*tilt), margin))
         frames.append(FingerFrame(float(w), tuple(tags)))
     return frames
 
@@ -188,12 +190,16 @@ def render(
         normal = tag.rotation[:, 2]
         depth = (tag.centre @ normal) / (d @ normal)
         local = (d * depth[..., None] - tag.centre) @ tag.rotation[:, :2]
-        col = np.floor(local[..., 0] / module + 4).astype(int)
-        row = np.floor(local[..., 1] / module + 4).astype(int)
-        inside = (col >= 0) & (col < 8) & (row >= 0) & (row < 8)
+        col = np.floor(local[..., 0] / module + 3).astype(int)
+        row = np.floor(local[..., 1] / module + 3).astype(int)
+        inside = (col >= 0) & (col < 6) & (row >= 0) & (row < 6)
+        on_paper = (np.abs(local) < (3 + tag.margin) * module).all(-1)
+        hit = d * depth[..., None]
         on_plate = (np.abs(local) < plate).all(-1) & (depth > 0)
+        on_plate &= hit[..., 0] * np.sign(tag.centre[0]) > 0  # each finger on its own side
         cells = tag_cells(tag.marker_id)
-        value = np.where(inside, cells[row.clip(0, 7), col.clip(0, 7)], FINGER)
+        value = np.where(on_paper, PAPER, FINGER)
+        value = np.where(inside, cells[row.clip(0, 5), col.clip(0, 5)], value)
         light = 1.0 + 0.25 * local[..., 0] / plate - 0.1 * local[..., 1] / plate  # uneven light
         patch = img[y0:y1, x0:x1].repeat(ss, 0).repeat(ss, 1)
         patch = np.where(on_plate, value * light, patch)

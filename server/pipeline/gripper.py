@@ -8,13 +8,17 @@ then in `<data root>/config/gripper/`:
   per id, with `default`); optional `gripper_id` (fingers are ids 6g and 6g+1),
   `nominal_z` and `z_tolerance` (metres, UMI's depth filter, default 0.072 +- 0.008);
 - `gopro_intrinsics.json`: OpenICC fisheye intrinsics, scaled to the video's resolution;
-- `gripper_range.json` (UMI's calibration output: `min_width`, `max_width`) or a
-  calibration clip `calibration.mp4` (the gripper closed and opened fully) to measure it.
+- optional calibration: `gripper_range.json` (UMI's: `min_width`, `max_width`, the tag
+  distances closed and open; plus `actual_min_width`, `actual_max_width`, the gripper's own
+  widths there) and/or a clip `calibration.mp4` (the gripper closed and opened fully) that
+  measures `min_width`/`max_width` when the JSON does not give them.
 
-Each marker's pose comes from its undistorted corners (IPPE square); the width is the x
-distance of the two finger markers, or twice the x offset of the one seen. Widths are
-mapped through the calibration range, interpolated over frames without a detection, and
-the detection rate is reported. Output: `derived/gripper_width.npz` (`t_s`, `width_m` raw
+Each marker's corners are refined on its edges (`refine_corners`) and its pose comes from
+the undistorted corners (IPPE square); the width is the x distance of the two finger
+markers, or twice the x offset of the one seen. Without the actual widths the width is
+the raw tag-to-tag distance (`calibrated: false` in the summary); with them it is mapped
+linearly onto the gripper's own. Widths are interpolated over frames without a detection,
+and the detection rate is reported. Output: `derived/gripper_width.npz` (`t_s`, `width_m` raw
 with NaN where not detected, `width_interp_m`, `detected`) and `derived/gripper_width.json`.
 """
 
@@ -47,6 +51,9 @@ class GripperError(ValueError):
 
 
 class GripperRange(BaseModel):
+    """UMI's gripper_range.json: the tag-to-tag distance measured with the gripper fully
+    closed and fully open, and (our addition) the gripper's own widths there."""
+
     min_width: float
     max_width: float
     actual_min_width: float | None = None  # what min_width really is (default: as measured)
@@ -64,6 +71,8 @@ class GripperSummary(BaseModel):
     max_width_m: float | None
     calibration: GripperRange | None
     calibration_source: str
+    calibrated: bool = False  # False: widths are the raw tag-to-tag distance
+    width_meaning: str = ""
 
 
 @dataclass(frozen=True)
@@ -152,11 +161,16 @@ def _detector(config: GripperConfig) -> cv2.aruco.ArucoDetector:
 
 
 def marker_positions(
-    gray: np.ndarray, detector: cv2.aruco.ArucoDetector, config: GripperConfig, cam: Fisheye
+    gray: np.ndarray,
+    detector: cv2.aruco.ArucoDetector,
+    config: GripperConfig,
+    cam: Fisheye,
+    detect_width: int = DETECT_WIDTH,
 ) -> dict[int, np.ndarray]:
-    """Marker id -> tvec (m, camera frame) for every configured marker in the frame."""
+    """Marker id -> tvec (m, camera frame) for every configured marker in the frame, found
+    on the frame downscaled to `detect_width` and refined at full resolution."""
     h, w = gray.shape
-    scale = min(1.0, DETECT_WIDTH / w)
+    scale = min(1.0, detect_width / w)
     small = cv2.resize(gray, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
     corners, ids, _ = detector.detectMarkers(small if scale < 1 else gray)
     out: dict[int, np.ndarray] = {}
@@ -316,22 +330,67 @@ def measure(
 
 
 def calibration(config: GripperConfig) -> tuple[GripperRange | None, str]:
-    """The calibrated range: gripper_range.json, else measured from calibration.mp4."""
+    """The calibration: gripper_range.json, its measured range (`min_width`, `max_width`)
+    taken from calibration.mp4 when the file gives only the actual widths or is absent."""
     path = config.directory / RANGE
+    given: dict = {}
     if path.exists():
         try:
-            return GripperRange.model_validate_json(path.read_bytes()), RANGE
+            given = json.loads(path.read_bytes())
+            if not isinstance(given, dict):
+                raise ValueError("not a JSON object")
+            if "min_width" in given and "max_width" in given:
+                return GripperRange.model_validate(given), RANGE
         except ValueError as exc:
             raise GripperError(f"{path}: {exc}") from exc
     clip = config.directory / CALIBRATION_CLIP
-    if clip.exists():
-        _, widths, _ = measure(probe_chapters([clip]), config)
-        if np.isfinite(widths).sum() < 2:
-            raise GripperError(f"{clip}: the finger markers are not seen in the calibration clip")
-        return GripperRange(
-            min_width=float(np.nanmin(widths)), max_width=float(np.nanmax(widths))
-        ), CALIBRATION_CLIP
-    return None, "none (raw widths)"
+    if not clip.exists():
+        if given:
+            raise GripperError(f"{path}: no min_width/max_width and no {CALIBRATION_CLIP}")
+        return None, "none (raw widths)"
+    _, widths, _ = measure(probe_chapters([clip]), config)
+    if np.isfinite(widths).sum() < 2:
+        raise GripperError(f"{clip}: the finger markers are not seen in the calibration clip")
+    lo, hi = plateaus(widths)
+    try:
+        rng = GripperRange.model_validate({**given, "min_width": lo, "max_width": hi})
+    except ValueError as exc:
+        raise GripperError(f"{path}: {exc}") from exc
+    return rng, CALIBRATION_CLIP + (f" + {RANGE}" if given else "")
+
+
+PLATEAU_M = 0.001
+
+
+def plateaus(widths: np.ndarray) -> tuple[float, float]:
+    """Closed and open widths of a calibration clip: the median of the frames within 1 mm
+    of its 1st and 99th percentile (UMI takes the min and max, which keeps the noise of
+    the single most extreme frame)."""
+    w = widths[np.isfinite(widths)]
+    lo_end, hi_end = np.percentile(w, [1, 99])
+    lo = float(np.median(w[w <= lo_end + PLATEAU_M]))
+    hi = float(np.median(w[w >= hi_end - PLATEAU_M]))
+    return lo, hi
+
+
+def is_calibrated(rng: GripperRange | None) -> bool:
+    """Whether widths are mapped onto the gripper's own widths (a calibration with them)."""
+    return rng is not None and (
+        rng.actual_min_width is not None or rng.actual_max_width is not None
+    ) and rng.max_width > rng.min_width  # fmt: skip
+
+
+def width_meaning(rng: GripperRange | None) -> str:
+    if not is_calibrated(rng):
+        return (
+            "raw tag-to-tag distance: the x distance of the two finger tags' centres in the "
+            "camera frame (no calibration with the gripper's own closed/open widths)"
+        )
+    lo, hi = calibrate(np.array([rng.min_width, rng.max_width]), rng)
+    return (
+        f"calibrated: tag distances {rng.min_width * 1e3:.1f}-{rng.max_width * 1e3:.1f} mm "
+        f"mapped linearly onto the gripper's own {lo * 1e3:.1f}-{hi * 1e3:.1f} mm"
+    )
 
 
 def calibrate(widths: np.ndarray, rng: GripperRange | None) -> np.ndarray:
@@ -367,6 +426,8 @@ def run_gripper(
         max_width_m=float(np.nanmax(width)) if ok.any() else None,
         calibration=rng,
         calibration_source=source,
+        calibrated=is_calibrated(rng),
+        width_meaning=width_meaning(rng),
     )
     buf = io.BytesIO()
     np.savez(buf, t_s=t, width_m=width, width_interp_m=interp, detected=ok)

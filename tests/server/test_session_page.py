@@ -115,4 +115,5 @@ def test_session_page_shows_gripper_width_and_imu(server, tmp_path, shared_data)
     assert "Gripper width" in html and "100.0 % of 4 episode frames" in html
     assert f"{1000 * cal.min_width:.1f} – {1000 * cal.max_width:.1f} mm (calibration.mp4)" in html
     assert 'aria-label="width mm"' in html
+    assert not grip.calibrated and "raw tag-to-tag distance" in html  # no actual widths given
     assert "GoPro IMU" in html and f"{imu.samples} at {imu.rate_hz:.1f} Hz" in html
