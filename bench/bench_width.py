@@ -36,6 +36,7 @@ from server.pipeline.gripper import (
     GripperConfig,
     GripperRange,
     _detector,
+    _distort,
     _pose,
     _undistort,
     calibrate,
@@ -43,6 +44,7 @@ from server.pipeline.gripper import (
     fisheye_for,
     load_config,
     marker_positions,
+    refine_corners,
     width_of,
 )
 from server.pipeline.video import iter_gray_frames, probe_chapters
@@ -198,6 +200,54 @@ HEADER = f"  {'method':34s} {'seen':>6s} {'slope':>8s} {'med mm':>7s} {'p95 mm':
 )
 
 
+def corner_rows(config: GripperConfig, cam: Fisheye, grays, frames, lens: KB4Lens) -> None:
+    """Corner error (px) of each refinement against the true corners of the hard set."""
+    s = MARKER_M / 2
+    square = np.array([[-s, -s], [s, -s], [s, s], [-s, s]])
+    truth = {
+        (i, t.marker_id): lens.project(t.centre + square @ t.rotation[:, :2].T)
+        for i, f in enumerate(frames)
+        for t in f.tags
+    }
+    print(f"  {'corners':34s} {'median px':>9s} {'p95 px':>7s} {'outward px':>10s}")
+    for name in ("cornerSubPix 5x5", "none", "aruco subpix", "aruco contour", "aruco apriltag",
+                 "stage (edge lines)"):  # fmt: skip
+        errors, outward = [], []
+        for i, gray in enumerate(grays):
+            for marker_id, c in corners_of(config, cam, name, gray):
+                true = truth.get((i, marker_id))
+                if true is None:
+                    continue
+                k = np.argmin([np.abs(np.roll(true, -j, 0) - c).sum() for j in range(4)])
+                true = np.roll(true, -k, 0)
+                radial = true - true.mean(0)
+                radial /= np.linalg.norm(radial, axis=1, keepdims=True)
+                errors.append(np.linalg.norm(c - true, axis=1))
+                outward.append(((c - true) * radial).sum(1))
+        e, o = np.concatenate(errors), np.concatenate(outward)
+        print(f"  {name:34s} {np.median(e):9.3f} {np.percentile(e, 95):7.3f} {o.mean():+10.3f}")
+
+
+def corners_of(config: GripperConfig, cam: Fisheye, name: str, gray: np.ndarray):
+    """(id, corners px) of the finger markers found with refinement `name`."""
+    params = cv2.aruco.DetectorParameters()
+    modes = {"aruco subpix": 1, "aruco contour": 2, "aruco apriltag": 3}
+    params.cornerRefinementMethod = modes.get(name, 0)
+    detector = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(config.dictionary), params)
+    corners, ids, _ = detector.detectMarkers(gray)
+    criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 30, 0.01)
+    for marker_id, c in zip([] if ids is None else ids.ravel().tolist(), corners, strict=True):
+        pts = c.reshape(4, 2).astype(np.float32)
+        if name == "cornerSubPix 5x5":
+            pts = cv2.cornerSubPix(gray, pts.reshape(-1, 1, 2), (5, 5), (-1, -1), criteria)
+        elif name.startswith("stage"):
+            norm = refine_corners(gray, pts.astype(np.float64), cam)
+            if norm is None:
+                continue
+            pts = _distort(norm, cam)
+        yield marker_id, pts.reshape(4, 2).astype(np.float64)
+
+
 def hard_rows(config: GripperConfig, intrinsics: dict, grays, truth, size, cal) -> None:
     cam = fisheye_for(intrinsics, size)
     print(HEADER)
@@ -256,6 +306,7 @@ def main(argv: list[str] | None = None) -> None:
             f" ms/frame; limit (true corners): {limit(frames, lens, cam, config):.1e} mm"
         )
         hard_rows(config, intrinsics, grays, truth, size, cal)
+        corner_rows(config, cam, grays, frames, lens)
 
         m = n // 3
         umi_lens = KB4Lens.from_openicc(intrinsics, size, aspect=False)

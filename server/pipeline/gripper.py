@@ -43,7 +43,7 @@ ARUCO_CONFIG = "aruco_config.yaml"
 INTRINSICS = "gopro_intrinsics.json"
 RANGE = "gripper_range.json"
 CALIBRATION_CLIP = "calibration.mp4"
-DETECT_WIDTH = 1400  # finger markers are small: detect at about half of 2.7K, refine at full
+DETECT_WIDTH = 960  # detect on frames at most this wide, refine at full (docs/benchmarks.md)
 
 
 class GripperError(ValueError):
