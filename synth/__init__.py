@@ -4,5 +4,7 @@ server/ only).
 
 - `synth.recorded`: a whole session recorded by the real recorder from synthetic cameras.
 - `synth.gopro_session`: session folders with a rendered GoPro clip and a known clock mapping.
+- `synth.finger_tags`: finger-tag clips made independently of the gripper width stage
+  (ray-cast through UMI's fisheye lens), with the true width per frame.
 - `synth.live`: real servers in child processes, tokens, and quick session folders.
 """

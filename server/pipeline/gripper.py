@@ -171,8 +171,11 @@ def marker_positions(
     on the frame downscaled to `detect_width` and refined at full resolution."""
     h, w = gray.shape
     scale = min(1.0, detect_width / w)
-    small = cv2.resize(gray, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
-    corners, ids, _ = detector.detectMarkers(small if scale < 1 else gray)
+    if scale < 1:
+        gray_small = cv2.resize(gray, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+        corners, ids, _ = detector.detectMarkers(gray_small)
+    else:
+        corners, ids, _ = detector.detectMarkers(gray)
     out: dict[int, np.ndarray] = {}
     if ids is None:
         return out
@@ -201,23 +204,16 @@ def refine_corners(
     the edge points are undistorted, and a line is fitted to them there, where the
     square's edges are straight; the corners are the lines' intersections. A second pass
     samples along the edges the first one found. Corner-based refinement (OpenCV's
-    cornerSubPix, ArUco's own modes) measured 0.5-2 px off on 50 px tags at 960x720 and
-    pulled inward, which shrinks the tag's depth and the width with it (see
-    docs/benchmarks.md, "Gripper width").
+    cornerSubPix, ArUco's own modes) measured 0.5-0.9 px off at the median on 50 px tags
+    at 960x720, mostly inward; a tag that looks 1 % small reads 1 % deep, and its width
+    1 % wide (docs/benchmarks.md, "Gripper width").
     """
     norm = _undistort(corners_px, cam)
-    image = gray.astype(np.float32)
     for _ in range(iterations):
-        px = _distort(norm, cam)
-        module = float(np.mean(np.linalg.norm(px - np.roll(px, -1, 0), axis=1))) / 6
-        offsets = np.arange(-max(1.5, module / 2), max(1.5, module / 2) + 1e-9, EDGE_STEP_PX)
-        centre = px.mean(0)
-        lines = []
-        for k in range(4):
-            found = _edge_points(image, norm[k], norm[(k + 1) % 4], centre, offsets, cam)
-            if found is None:
-                return None
-            lines.append(_fit_line(_undistort(found, cam)))
+        edges = _edge_points(gray, norm, cam)
+        if edges is None:
+            return None
+        lines = [_fit_line(points) for points in edges]
         norm = np.array([_intersect(lines[k - 1], lines[k]) for k in range(4)])
     return norm
 
@@ -226,29 +222,43 @@ EDGE_SAMPLES = 16  # points per edge, spread over its middle 76 % (away from the
 EDGE_STEP_PX = 0.2  # profile sampling step along the edge normal
 
 
-def _edge_points(
-    image: np.ndarray,
-    a: np.ndarray,
-    b: np.ndarray,
-    centre: np.ndarray,
-    offsets: np.ndarray,
-    cam: Fisheye,
-) -> np.ndarray | None:
-    """Sub-pixel points (pixels) of the edge from undistorted corner a to b, or None."""
-    base = a + np.linspace(0.12, 0.88, EDGE_SAMPLES)[:, None] * (b - a)
+def _edge_points(gray: np.ndarray, norm: np.ndarray, cam: Fisheye) -> list[np.ndarray] | None:
+    """Sub-pixel points of each edge (corner k to k+1 of the undistorted `norm`), returned
+    undistorted; None if an edge has fewer than half its points."""
+    n = EDGE_SAMPLES
+    a, b = norm[:, None, :], np.roll(norm, -1, 0)[:, None, :]
+    base = a + np.linspace(0.12, 0.88, n)[None, :, None] * (b - a)  # (4, n, 2)
     eps = (b - a) * 1e-3
-    p0 = _distort(base, cam)  # on the edge as the lens curves it
-    tangent = _distort(base + eps, cam) - _distort(base - eps, cam)
-    tangent /= np.linalg.norm(tangent, axis=1, keepdims=True)
-    normal = np.stack([tangent[:, 1], -tangent[:, 0]], 1)
-    normal *= np.sign(((p0 - centre) * normal).sum(1, keepdims=True))  # pointing outward
-    pts = (p0[:, None, :] + offsets[None, :, None] * normal[:, None, :]).astype(np.float32)
-    profiles = cv2.remap(image, pts[..., 0], pts[..., 1], cv2.INTER_LINEAR)
-    edge = _half_way(profiles, offsets)
+    moved = _distort(np.concatenate([base, base + eps, base - eps]).reshape(-1, 2), cam)
+    p0, ahead, behind = moved.reshape(3, 4, n, 2)  # on the edges as the lens curves them
+    corners = _distort(norm, cam)
+    tangent = ahead - behind
+    tangent /= np.linalg.norm(tangent, axis=-1, keepdims=True)
+    normal = np.stack([tangent[..., 1], -tangent[..., 0]], -1)
+    normal *= np.sign(((p0 - corners.mean(0)) * normal).sum(-1, keepdims=True))  # outward
+    module = float(np.mean(np.linalg.norm(corners - np.roll(corners, -1, 0), axis=1))) / 6
+    half = max(1.5, module / 2)
+    offsets = np.arange(-half, half + 1e-9, EDGE_STEP_PX)
+    pts = p0[..., None, :] + offsets[:, None] * normal[..., None, :]  # (4, n, offsets, 2)
+    profiles = _sample(gray, pts.reshape(4 * n, len(offsets), 2))
+    edge = _half_way(profiles, offsets).reshape(4, n)
     ok = np.isfinite(edge)
-    if ok.sum() < EDGE_SAMPLES // 2:
+    if (ok.sum(1) < n // 2).any():
         return None
-    return p0[ok] + edge[ok, None] * normal[ok]
+    found = p0 + np.nan_to_num(edge)[..., None] * normal
+    undistorted = _undistort(found[ok], cam)
+    return np.split(undistorted, np.cumsum(ok.sum(1))[:3])
+
+
+def _sample(gray: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """Bilinear samples of the image at `pts` (..., 2), from a float crop around them."""
+    h, w = gray.shape
+    x0, y0 = np.clip(np.floor(pts.reshape(-1, 2).min(0)).astype(int) - 1, 0, [w - 1, h - 1])
+    x1, y1 = np.clip(np.ceil(pts.reshape(-1, 2).max(0)).astype(int) + 2, 1, [w, h])
+    crop = gray[y0:y1, x0:x1].astype(np.float32)
+    xs = (pts[..., 0] - x0).astype(np.float32)
+    ys = (pts[..., 1] - y0).astype(np.float32)
+    return cv2.remap(crop, xs, ys, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
 
 
 def _half_way(profiles: np.ndarray, offsets: np.ndarray, contrast: float = 20.0) -> np.ndarray:
