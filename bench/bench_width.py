@@ -272,6 +272,38 @@ def hard_rows(config: GripperConfig, intrinsics: dict, grays, truth, size, cal) 
     )
 
 
+VARIANTS = (  # label, finger_frames options, render options
+    ("white margins 0.75-0.9 modules", {"margin_modules": (0.75, 0.9)}, {}),
+    ("white margins 2.5-3 modules", {"margin_modules": (2.5, 3.0)}, {}),
+    ("white fingers (no dark surround)", {}, {"finger": 225.0}),
+    ("blur sigma 1.2 px", {}, {"blur_px": 1.2}),
+    ("sharp (sigma 0.3 px), 2 Mbit/s", {}, {"blur_px": 0.3, "bitrate": 2_000_000}),
+    ("facing the camera, 20-40 mm low", {"y_m": (0.02, 0.04), "tilt_deg": 0.0}, {}),
+)
+
+
+def variant_rows(config: GripperConfig, intrinsics: dict, root: Path, n: int) -> None:
+    """The stage, the stage before and UMI's algorithm on variants of the hard set."""
+    size = (960, 720)
+    cam, lens = fisheye_for(intrinsics, size), KB4Lens.from_openicc(intrinsics, size)
+    print(f"  {'variant':34s} {'method':>12s} {'seen':>6s} {'slope':>8s} {'med mm':>7s} "
+          f"{'max mm':>7s}")  # fmt: skip
+    for label, frame_options, render_options in VARIANTS:
+        frames = finger_frames(n, seed=41, **frame_options)
+        truth = render_clip(root / "variant.mp4", frames, lens, seed=5, supersample=4,
+                            **render_options)  # fmt: skip
+        grays = decode(root / "variant.mp4")
+        methods = {
+            "stage": stage(config, cam),
+            "before": corner_method(config, cam, "cornerSubPix 5x5"),
+            "UMI": umi_reference(config, intrinsics, size),
+        }
+        for name, method in methods.items():
+            r = score(method, grays, truth, config)
+            print(f"  {label:34s} {name:>12s} {r['seen']:6.1%} {r['slope']:8.4f} "
+                  f"{r['median']:7.3f} {r['max']:7.3f}", flush=True)  # fmt: skip
+
+
 def calibration_range(lens: KB4Lens, directory: Path, seed: int) -> GripperRange:
     """The stage's calibration from a hard-set clip of the gripper closed and open (8 frames
     each) and a gripper_range.json giving the true closed/open widths."""
@@ -309,6 +341,9 @@ def main(argv: list[str] | None = None) -> None:
         corner_rows(config, cam, grays, frames, lens)
 
         m = n // 3
+        print(f"\nvariants of the hard set, {m - 10} frames each (4x supersampled):")
+        variant_rows(config, intrinsics, root, m - 10)
+
         umi_lens = KB4Lens.from_openicc(intrinsics, size, aspect=False)
         truth_u = render_clip(root / "umi.mp4", finger_frames(m, seed=8), umi_lens, seed=2)
         print(f"\nhard set, lens rendered as UMI reads the JSON (fy = fx), {m} frames:")

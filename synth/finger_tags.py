@@ -173,6 +173,7 @@ def render(
     supersample: int = 6,
     blur_px: float = 0.6,
     noise: float = 1.5,
+    finger: float = FINGER,
 ) -> np.ndarray:
     """One grey frame (uint8, h x w): a textured background with the two fingers' tags."""
     w, h = lens.size
@@ -198,7 +199,7 @@ def render(
         on_plate = (np.abs(local) < plate).all(-1) & (depth > 0)
         on_plate &= hit[..., 0] * np.sign(tag.centre[0]) > 0  # each finger on its own side
         cells = tag_cells(tag.marker_id)
-        value = np.where(on_paper, PAPER, FINGER)
+        value = np.where(on_paper, PAPER, finger)
         value = np.where(inside, cells[row.clip(0, 5), col.clip(0, 5)], value)
         light = 1.0 + 0.25 * local[..., 0] / plate - 0.1 * local[..., 1] / plate  # uneven light
         patch = img[y0:y1, x0:x1].repeat(ss, 0).repeat(ss, 1)
