@@ -9,9 +9,10 @@ would be, and no homography or OpenCV projection is involved. Frames are area-do
 blurred like a lens, given sensor noise and compressed with H.264 at a GoPro-like bitrate.
 
 The tags are UMI's finger tags (DICT_4X4_50 ids 0 and 1, 16 mm black square, a white
-margin of 0.75-2 modules on a dark finger), symmetric about the camera's axis (UMI's width rule),
-at depths around UMI's nominal 0.072 m, tilted a little, low in the view down to near the
-image's lower edge. The true width is the x distance of the two tag centres.
+margin of 0.75-2 modules on a dark finger), symmetric about the camera's axis (UMI's
+width rule), at depths around UMI's nominal 0.072 m, tilted a little, low in the view
+down to near the image's lower edge. The true width is the x distance of the two tag
+centres.
 """
 
 from __future__ import annotations
@@ -190,12 +191,12 @@ def render(
         d = lens.rays(*np.meshgrid(u, v))
         normal = tag.rotation[:, 2]
         depth = (tag.centre @ normal) / (d @ normal)
-        local = (d * depth[..., None] - tag.centre) @ tag.rotation[:, :2]
+        hit = d * depth[..., None]  # where each ray meets the tag's plane
+        local = (hit - tag.centre) @ tag.rotation[:, :2]
         col = np.floor(local[..., 0] / module + 3).astype(int)
         row = np.floor(local[..., 1] / module + 3).astype(int)
         inside = (col >= 0) & (col < 6) & (row >= 0) & (row < 6)
         on_paper = (np.abs(local) < (3 + tag.margin) * module).all(-1)
-        hit = d * depth[..., None]
         on_plate = (np.abs(local) < plate).all(-1) & (depth > 0)
         on_plate &= hit[..., 0] * np.sign(tag.centre[0]) > 0  # each finger on its own side
         cells = tag_cells(tag.marker_id)
