@@ -8,13 +8,17 @@ then in `<data root>/config/gripper/`:
   per id, with `default`); optional `gripper_id` (fingers are ids 6g and 6g+1),
   `nominal_z` and `z_tolerance` (metres, UMI's depth filter, default 0.072 +- 0.008);
 - `gopro_intrinsics.json`: OpenICC fisheye intrinsics, scaled to the video's resolution;
-- `gripper_range.json` (UMI's calibration output: `min_width`, `max_width`) or a
-  calibration clip `calibration.mp4` (the gripper closed and opened fully) to measure it.
+- optional calibration: `gripper_range.json` (UMI's: `min_width`, `max_width`, the tag
+  distances closed and open; plus `actual_min_width`, `actual_max_width`, the gripper's own
+  widths there) and/or a clip `calibration.mp4` (the gripper closed and opened fully) that
+  measures `min_width`/`max_width` when the JSON does not give them.
 
-Each marker's pose comes from its undistorted corners (IPPE square); the width is the x
-distance of the two finger markers, or twice the x offset of the one seen. Widths are
-mapped through the calibration range, interpolated over frames without a detection, and
-the detection rate is reported. Output: `derived/gripper_width.npz` (`t_s`, `width_m` raw
+Each marker's corners are refined on its edges (`refine_corners`) and its pose comes from
+the undistorted corners (IPPE square); the width is the x distance of the two finger
+markers, or twice the x offset of the one seen. Without the actual widths the width is
+the raw tag-to-tag distance (`calibrated: false` in the summary); with them it is mapped
+linearly onto the gripper's own. Widths are interpolated over frames without a detection,
+and the detection rate is reported. Output: `derived/gripper_width.npz` (`t_s`, `width_m` raw
 with NaN where not detected, `width_interp_m`, `detected`) and `derived/gripper_width.json`.
 """
 
@@ -41,7 +45,7 @@ ARUCO_CONFIG = "aruco_config.yaml"
 INTRINSICS = "gopro_intrinsics.json"
 RANGE = "gripper_range.json"
 CALIBRATION_CLIP = "calibration.mp4"
-DETECT_WIDTH = 1400  # finger markers are small: detect at about half of 2.7K, refine at full
+DETECT_WIDTH = 960  # detect on frames at most this wide, refine at full (docs/benchmarks.md)
 
 
 class GripperError(ValueError):
@@ -49,6 +53,9 @@ class GripperError(ValueError):
 
 
 class GripperRange(BaseModel):
+    """UMI's gripper_range.json: the tag-to-tag distance measured with the gripper fully
+    closed and fully open, and (our addition) the gripper's own widths there."""
+
     min_width: float
     max_width: float
     actual_min_width: float | None = None  # what min_width really is (default: as measured)
@@ -66,6 +73,8 @@ class GripperSummary(BaseModel):
     max_width_m: float | None
     calibration: GripperRange | None
     calibration_source: str
+    calibrated: bool = False  # False: widths are the raw tag-to-tag distance
+    width_meaning: str = ""
 
 
 @dataclass(frozen=True)
@@ -149,36 +158,151 @@ def fisheye_for(intrinsics: dict, size: tuple[int, int]) -> Fisheye:
 
 
 def _detector(config: GripperConfig) -> cv2.aruco.ArucoDetector:
-    params = cv2.aruco.DetectorParameters()
+    params = cv2.aruco.DetectorParameters()  # corners refined here (refine_corners), not by ArUco
     return cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(config.dictionary), params)
 
 
 def marker_positions(
-    gray: np.ndarray, detector: cv2.aruco.ArucoDetector, config: GripperConfig, cam: Fisheye
+    gray: np.ndarray,
+    detector: cv2.aruco.ArucoDetector,
+    config: GripperConfig,
+    cam: Fisheye,
+    detect_width: int = DETECT_WIDTH,
 ) -> dict[int, np.ndarray]:
-    """Marker id -> tvec (m, camera frame) for every configured marker in the frame."""
+    """Marker id -> tvec (m, camera frame) for every configured marker in the frame, found
+    on the frame downscaled to `detect_width` and refined at full resolution."""
     h, w = gray.shape
-    scale = min(1.0, DETECT_WIDTH / w)
-    small = cv2.resize(gray, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
-    corners, ids, _ = detector.detectMarkers(small if scale < 1 else gray)
+    scale = min(1.0, detect_width / w)
+    if scale < 1:
+        gray_small = cv2.resize(gray, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+        corners, ids, _ = detector.detectMarkers(gray_small)
+    else:
+        corners, ids, _ = detector.detectMarkers(gray)
     out: dict[int, np.ndarray] = {}
     if ids is None:
         return out
-    criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 30, 0.01)
     for marker_id, c in zip(ids.ravel().tolist(), corners, strict=True):
         size = config.size_of(marker_id)
         if size is None or marker_id not in (config.left_id, config.right_id):
             continue
-        pts = (c.reshape(4, 2) / scale).astype(np.float32)
-        pts = cv2.cornerSubPix(gray, pts.reshape(-1, 1, 2), (5, 5), (-1, -1), criteria)
-        tvec = _pose(pts.reshape(1, 4, 2), size, cam)
+        # a detection at `scale` maps back to full-resolution pixel centres like this
+        pts = (c.reshape(4, 2).astype(np.float64) + 0.5) / scale - 0.5
+        norm = refine_corners(gray, pts, cam)
+        tvec = None if norm is None else _pose(norm, size)
         if tvec is not None:
             out[marker_id] = tvec
     return out
 
 
-def _pose(corners: np.ndarray, size: float, cam: Fisheye) -> np.ndarray | None:
-    norm = cv2.fisheye.undistortPoints(corners.astype(np.float64), cam.K, cam.D)
+def refine_corners(
+    gray: np.ndarray, corners_px: np.ndarray, cam: Fisheye, iterations: int = 2
+) -> np.ndarray | None:
+    """The outer corners of a marker's black square, undistorted (normalized image
+    coordinates, 4 x 2), from straight lines fitted to its four edges; None if an edge is
+    not found.
+
+    Each edge is sampled at sub-pixel precision along its normal (where the profile crosses
+    half way from the black border to the white margin: unbiased for any symmetric blur),
+    the edge points are undistorted, and a line is fitted to them there, where the
+    square's edges are straight; the corners are the lines' intersections. A second pass
+    samples along the edges the first one found. Corner-based refinement (OpenCV's
+    cornerSubPix, ArUco's own modes) measured 0.5-0.9 px off at the median on 50 px tags
+    at 960x720, mostly inward; a tag that looks 1 % small reads 1 % deep, and its width
+    1 % wide (docs/benchmarks.md, "Gripper width").
+    """
+    norm = _undistort(corners_px, cam)
+    for _ in range(iterations):
+        edges = _edge_points(gray, norm, cam)
+        if edges is None:
+            return None
+        lines = [_fit_line(points) for points in edges]
+        norm = np.array([_intersect(lines[k - 1], lines[k]) for k in range(4)])
+    return norm
+
+
+EDGE_SAMPLES = 16  # points per edge, spread over its middle 76 % (away from the corners)
+EDGE_STEP_PX = 0.2  # profile sampling step along the edge normal
+
+
+def _edge_points(gray: np.ndarray, norm: np.ndarray, cam: Fisheye) -> list[np.ndarray] | None:
+    """Sub-pixel points of each edge (corner k to k+1 of the undistorted `norm`), returned
+    undistorted; None if an edge has fewer than half its points."""
+    n = EDGE_SAMPLES
+    a, b = norm[:, None, :], np.roll(norm, -1, 0)[:, None, :]
+    base = a + np.linspace(0.12, 0.88, n)[None, :, None] * (b - a)  # (4, n, 2)
+    eps = (b - a) * 1e-3
+    moved = _distort(np.concatenate([base, base + eps, base - eps]).reshape(-1, 2), cam)
+    p0, ahead, behind = moved.reshape(3, 4, n, 2)  # on the edges as the lens curves them
+    corners = _distort(norm, cam)
+    tangent = ahead - behind
+    tangent /= np.linalg.norm(tangent, axis=-1, keepdims=True)
+    normal = np.stack([tangent[..., 1], -tangent[..., 0]], -1)
+    normal *= np.sign(((p0 - corners.mean(0)) * normal).sum(-1, keepdims=True))  # outward
+    module = float(np.mean(np.linalg.norm(corners - np.roll(corners, -1, 0), axis=1))) / 6
+    half = max(1.5, module / 2)
+    offsets = np.arange(-half, half + 1e-9, EDGE_STEP_PX)
+    pts = p0[..., None, :] + offsets[:, None] * normal[..., None, :]  # (4, n, offsets, 2)
+    profiles = _sample(gray, pts.reshape(4 * n, len(offsets), 2))
+    edge = _half_way(profiles, offsets).reshape(4, n)
+    ok = np.isfinite(edge)
+    if (ok.sum(1) < n // 2).any():
+        return None
+    found = p0 + np.nan_to_num(edge)[..., None] * normal
+    undistorted = _undistort(found[ok], cam)
+    return np.split(undistorted, np.cumsum(ok.sum(1))[:3])
+
+
+def _sample(gray: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """Bilinear samples of the image at `pts` (..., 2), from a float crop around them."""
+    h, w = gray.shape
+    x0, y0 = np.clip(np.floor(pts.reshape(-1, 2).min(0)).astype(int) - 1, 0, [w - 1, h - 1])
+    x1, y1 = np.clip(np.ceil(pts.reshape(-1, 2).max(0)).astype(int) + 2, 1, [w, h])
+    crop = gray[y0:y1, x0:x1].astype(np.float32)
+    xs = (pts[..., 0] - x0).astype(np.float32)
+    ys = (pts[..., 1] - y0).astype(np.float32)
+    return cv2.remap(crop, xs, ys, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+
+
+def _half_way(profiles: np.ndarray, offsets: np.ndarray, contrast: float = 20.0) -> np.ndarray:
+    """Offset where each profile (dark inside -> bright outside) first crosses half way
+    between its ends; NaN where the contrast is too low or there is no crossing."""
+    n = max(2, len(offsets) // 5)
+    dark, bright = profiles[:, :n].mean(1), profiles[:, -n:].mean(1)
+    level = (dark + bright) / 2
+    first = np.argmax(profiles >= level[:, None], axis=1)
+    i0 = np.clip(first - 1, 0, len(offsets) - 2)
+    rows = np.arange(len(profiles))
+    v0, v1 = profiles[rows, i0], profiles[rows, i0 + 1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        frac = (level - v0) / (v1 - v0)
+    edge = offsets[i0] + frac * (offsets[1] - offsets[0])
+    bad = (bright - dark < contrast) | (first == 0) | ~((frac >= 0) & (frac <= 1))
+    return np.where(bad, np.nan, edge)
+
+
+def _fit_line(points: np.ndarray) -> tuple[np.ndarray, float]:
+    """Total least squares line n . p = d through 2-D points."""
+    c = points.mean(0)
+    n = np.linalg.svd(points - c)[2][1]
+    return n, float(n @ c)
+
+
+def _intersect(l1: tuple[np.ndarray, float], l2: tuple[np.ndarray, float]) -> np.ndarray:
+    return np.linalg.solve(np.array([l1[0], l2[0]]), np.array([l1[1], l2[1]]))
+
+
+def _undistort(px: np.ndarray, cam: Fisheye) -> np.ndarray:
+    pts = np.asarray(px, np.float64).reshape(-1, 1, 2)
+    return cv2.fisheye.undistortPoints(pts, cam.K, cam.D).reshape(-1, 2)
+
+
+def _distort(norm: np.ndarray, cam: Fisheye) -> np.ndarray:
+    pts = np.asarray(norm, np.float64).reshape(-1, 1, 2)
+    return cv2.fisheye.distortPoints(pts, cam.K, cam.D).reshape(-1, 2)
+
+
+def _pose(norm: np.ndarray, size: float) -> np.ndarray | None:
+    """tvec of a square marker of side `size` from its undistorted corners (IPPE square)."""
     s = size / 2
     obj = np.array([[-s, s, 0], [s, s, 0], [s, -s, 0], [-s, -s, 0]], np.float64)
     ok, _, tvec = cv2.solvePnP(
@@ -218,22 +342,67 @@ def measure(
 
 
 def calibration(config: GripperConfig) -> tuple[GripperRange | None, str]:
-    """The calibrated range: gripper_range.json, else measured from calibration.mp4."""
+    """The calibration: gripper_range.json, its measured range (`min_width`, `max_width`)
+    taken from calibration.mp4 when the file gives only the actual widths or is absent."""
     path = config.directory / RANGE
+    given: dict = {}
     if path.exists():
         try:
-            return GripperRange.model_validate_json(path.read_bytes()), RANGE
+            given = json.loads(path.read_bytes())
+            if not isinstance(given, dict):
+                raise ValueError("not a JSON object")
+            if "min_width" in given and "max_width" in given:
+                return GripperRange.model_validate(given), RANGE
         except ValueError as exc:
             raise GripperError(f"{path}: {exc}") from exc
     clip = config.directory / CALIBRATION_CLIP
-    if clip.exists():
-        _, widths, _ = measure(probe_chapters([clip]), config)
-        if np.isfinite(widths).sum() < 2:
-            raise GripperError(f"{clip}: the finger markers are not seen in the calibration clip")
-        return GripperRange(
-            min_width=float(np.nanmin(widths)), max_width=float(np.nanmax(widths))
-        ), CALIBRATION_CLIP
-    return None, "none (raw widths)"
+    if not clip.exists():
+        if given:
+            raise GripperError(f"{path}: no min_width/max_width and no {CALIBRATION_CLIP}")
+        return None, "none (raw widths)"
+    _, widths, _ = measure(probe_chapters([clip]), config)
+    if np.isfinite(widths).sum() < 2:
+        raise GripperError(f"{clip}: the finger markers are not seen in the calibration clip")
+    lo, hi = plateaus(widths)
+    try:
+        rng = GripperRange.model_validate({**given, "min_width": lo, "max_width": hi})
+    except ValueError as exc:
+        raise GripperError(f"{path}: {exc}") from exc
+    return rng, CALIBRATION_CLIP + (f" + {RANGE}" if given else "")
+
+
+PLATEAU_M = 0.001
+
+
+def plateaus(widths: np.ndarray) -> tuple[float, float]:
+    """Closed and open widths of a calibration clip: the median of the frames within 1 mm
+    of its 1st and 99th percentile (UMI takes the min and max, which keeps the noise of
+    the single most extreme frame)."""
+    w = widths[np.isfinite(widths)]
+    lo_end, hi_end = np.percentile(w, [1, 99])
+    lo = float(np.median(w[w <= lo_end + PLATEAU_M]))
+    hi = float(np.median(w[w >= hi_end - PLATEAU_M]))
+    return lo, hi
+
+
+def is_calibrated(rng: GripperRange | None) -> bool:
+    """Whether widths are mapped onto the gripper's own widths (a calibration with them)."""
+    return rng is not None and (
+        rng.actual_min_width is not None or rng.actual_max_width is not None
+    ) and rng.max_width > rng.min_width  # fmt: skip
+
+
+def width_meaning(rng: GripperRange | None) -> str:
+    if not is_calibrated(rng):
+        return (
+            "raw tag-to-tag distance: the x distance of the two finger tags' centres in the "
+            "camera frame (no calibration with the gripper's own closed/open widths)"
+        )
+    lo, hi = calibrate(np.array([rng.min_width, rng.max_width]), rng)
+    return (
+        f"calibrated: tag distances {rng.min_width * 1e3:.1f}-{rng.max_width * 1e3:.1f} mm "
+        f"mapped linearly onto the gripper's own {lo * 1e3:.1f}-{hi * 1e3:.1f} mm"
+    )
 
 
 def calibrate(widths: np.ndarray, rng: GripperRange | None) -> np.ndarray:
@@ -269,6 +438,8 @@ def run_gripper(
         max_width_m=float(np.nanmax(width)) if ok.any() else None,
         calibration=rng,
         calibration_source=source,
+        calibrated=is_calibrated(rng),
+        width_meaning=width_meaning(rng),
     )
     buf = io.BytesIO()
     np.savez(buf, t_s=t, width_m=width, width_interp_m=interp, detected=ok)
