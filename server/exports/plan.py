@@ -1,0 +1,306 @@
+"""What an export is made of: per session its derived files, per exported episode its GoPro
+frames with TCP pose, gripper width and nearest tactile frames (no image is read here).
+
+A session missing a file a format needs is named with what is missing. With poses, an
+episode is cut at its SLAM-lost frames into tracked runs, and runs shorter than
+`min_episode_frames` are dropped, as UMI's dataset plan does; `demo_start_pose` and
+`demo_end_pose` are the TCP poses at the first and last tracked frame of the episode.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from pydantic import TypeAdapter, ValidationError
+from scipy.spatial.transform import Rotation
+
+from server.exports.errors import ExportError
+from server.exports.spec import EpisodeChoice, ExportFormat, ExportOptions
+from server.pipeline import derived
+from server.pipeline.episodes import EpisodeRecord
+from server.pipeline.sync import SyncResult
+from server.pipeline.video import Chapter, probe_chapters, session_gopro_files
+from shared.manifest import SessionManifest, read_manifest
+
+TACTILE = ("tactile_left", "tactile_right")
+NEED_FILES = {
+    "slam": (derived.SLAM_TRAJECTORY_CSV, "SLAM has not run or was refused"),
+    "filter": (derived.FILTER_JSON, "the filter has not run"),
+    "gripper": (derived.GRIPPER_WIDTH_NPZ, "the gripper stage has not run (no gripper config?)"),
+}
+
+
+@dataclass
+class Trajectory:
+    tracked: np.ndarray  # bool per GoPro frame index (frames absent from the CSV: lost)
+    position: np.ndarray  # (frames, 3) camera-to-world
+    quat_xyzw: np.ndarray  # (frames, 4)
+
+
+@dataclass
+class SessionInputs:
+    session_id: str
+    session_dir: Path
+    manifest: SessionManifest
+    chapters: list[Chapter]
+    sync: SyncResult
+    records: list[EpisodeRecord]
+    slam: dict | None = None
+    filter: dict | None = None
+    trajectory: Trajectory | None = None
+    widths: tuple[np.ndarray, np.ndarray] | None = None  # detected (t_s, width_m)
+
+    @property
+    def fps(self) -> float:
+        return self.chapters[0].fps
+
+    def tactile_period_ms(self, name: str) -> float:
+        stream = next(s for s in self.manifest.streams if s.name == name)
+        return 1e3 / stream.fps
+
+
+@dataclass
+class ExportEpisode:
+    session: SessionInputs
+    source_index: int  # the episode's index in its session
+    frames: np.ndarray  # GoPro frame indices (across chapters), consecutive
+    t_s: np.ndarray  # their GoPro video time
+    tactile_index: dict[str, np.ndarray]  # per finger: index in that stream's time order
+    tactile_dt_ms: dict[str, np.ndarray]
+    tactile_gaps: int  # frames whose nearest tactile frame is > half a period away
+    tcp_pose: np.ndarray | None = None  # (n, 6): position, rotation vector
+    width: np.ndarray | None = None  # (n,) metres
+    demo_start_pose: np.ndarray | None = None  # (6,)
+    demo_end_pose: np.ndarray | None = None
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+
+@dataclass
+class ExportPlan:
+    format: ExportFormat
+    sessions: list[SessionInputs]
+    episodes: list[ExportEpisode]
+    fps: float
+    dropped: list[str] = field(default_factory=list)  # what was left out, and why
+
+    @property
+    def frames(self) -> int:
+        return sum(len(e) for e in self.episodes)
+
+
+def load_session(session_dir: Path, needs: tuple[str, ...]) -> SessionInputs:
+    """The derived files of one session; raises ExportError naming every missing one."""
+    session_dir = Path(session_dir)
+    sid = session_dir.name
+    d = session_dir / "derived"
+    if not (session_dir / "raw").is_dir():
+        raise ExportError(f"session {sid}: no such session ({session_dir})")
+    missing = []
+    if not (d / derived.SYNC_JSON).exists():
+        missing.append(f"{derived.SYNC_JSON} (sync has not run or was refused)")
+    if not (d / derived.EPISODES_JSON).exists():
+        missing.append(f"{derived.EPISODES_JSON} (the episodes stage has not run)")
+    for need in needs:
+        name, why = NEED_FILES[need]
+        if not (d / name).exists():
+            missing.append(f"{name} ({why})")
+    if missing:
+        raise ExportError(f"session {sid}: missing derived/" + ", derived/".join(missing))
+    try:
+        inputs = SessionInputs(
+            session_id=sid,
+            session_dir=session_dir,
+            manifest=read_manifest(session_dir / "raw"),
+            chapters=probe_chapters(session_gopro_files(session_dir / "raw")),
+            sync=SyncResult.model_validate_json((d / derived.SYNC_JSON).read_bytes()),
+            records=TypeAdapter(list[EpisodeRecord]).validate_json(
+                (d / derived.EPISODES_JSON).read_bytes()
+            ),
+        )
+        if "slam" in needs:
+            inputs.slam = _json_or_none(d / derived.SLAM_JSON)
+            inputs.trajectory = read_trajectory(d / derived.SLAM_TRAJECTORY_CSV)
+        if "filter" in needs:
+            inputs.filter = json.loads((d / derived.FILTER_JSON).read_bytes())
+        if "gripper" in needs:
+            inputs.widths = _detected_widths(d / derived.GRIPPER_WIDTH_NPZ)
+    except (OSError, ValueError, ValidationError, KeyError) as exc:
+        raise ExportError(f"session {sid}: unreadable derived files: {exc}") from exc
+    if not inputs.chapters:
+        raise ExportError(f"session {sid}: no GoPro video under raw/gopro")
+    return inputs
+
+
+def _json_or_none(path: Path) -> dict | None:
+    return json.loads(path.read_bytes()) if path.exists() else None
+
+
+def read_trajectory(path: Path) -> Trajectory:
+    """UMI's camera_trajectory.csv: rows by frame_idx; missing rows count as lost."""
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    if not rows:
+        raise ExportError(f"{path.name} holds no poses")
+    idx = np.array([int(r["frame_idx"]) for r in rows])
+    n = int(idx.max()) + 1
+    tracked = np.zeros(n, bool)
+    position = np.zeros((n, 3))
+    quat = np.tile([0.0, 0.0, 0.0, 1.0], (n, 1))
+    lost = np.array([r["is_lost"].strip().lower() in ("true", "1") for r in rows])
+    tracked[idx] = ~lost
+    position[idx] = [[float(r[k]) for k in ("x", "y", "z")] for r in rows]
+    q = np.array([[float(r[k]) for k in ("q_x", "q_y", "q_z", "q_w")] for r in rows])
+    norm = np.linalg.norm(q, axis=1)
+    tracked[idx] &= norm > 0.5  # a lost row carries a zero quaternion
+    quat[idx[norm > 0.5]] = q[norm > 0.5] / norm[norm > 0.5, None]
+    return Trajectory(tracked, position, quat)
+
+
+def _detected_widths(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    with np.load(path) as z:
+        t, w = z["t_s"], z["width_m"]
+    ok = np.isfinite(w)
+    order = np.argsort(t[ok])
+    return t[ok][order], w[ok][order]
+
+
+def tcp_poses(traj: Trajectory, frames: np.ndarray, cam_to_tcp_m) -> np.ndarray:
+    """TCP pose (position, rotation vector) per frame: camera pose times the TCP offset."""
+    rot = Rotation.from_quat(traj.quat_xyzw[frames])
+    pos = traj.position[frames] + rot.apply(np.asarray(cam_to_tcp_m, np.float64))
+    return np.concatenate([pos, rot.as_rotvec()], axis=1)
+
+
+def _selected(s: SessionInputs, record: EpisodeRecord, which: EpisodeChoice) -> str | None:
+    """Why an episode is left out, or None to export it."""
+    if record.frames_file is None:
+        return "no GoPro frames"
+    if which == "all":
+        return None
+    if not record.valid:
+        return record.reason or "invalid"
+    if s.filter is not None:
+        verdict = next(
+            (e for e in s.filter.get("episodes", []) if e["index"] == record.index), None
+        )
+        if verdict is None:
+            return "not in filter.json"
+        if not verdict.get("valid", False):
+            return verdict.get("reason") or "refused by the filter"
+    return None
+
+
+def _tracked_runs(tracked: np.ndarray) -> list[slice]:
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], tracked.astype(np.int8), [0]])))
+    return [slice(a, b) for a, b in zip(edges[::2], edges[1::2], strict=True)]
+
+
+def episodes_of(
+    s: SessionInputs, which: EpisodeChoice, options: ExportOptions, dropped: list[str]
+) -> list[ExportEpisode]:
+    out = []
+    for record in s.records:
+        why = _selected(s, record, which)
+        if why is not None:
+            dropped.append(f"{s.session_id} episode {record.index}: {why}")
+            continue
+        with np.load(s.session_dir / "derived" / record.frames_file) as z:
+            table = {k: z[k] for k in z.files}
+        out.extend(_cut(s, record.index, table, options, dropped))
+    return out
+
+
+def _cut(s, index, table, options, dropped) -> list[ExportEpisode]:
+    frames = table["gopro_frame"].astype(np.int64)
+    tactile = [n for n in TACTILE if f"{n}_index" in table]
+    gaps = np.zeros(len(frames), bool)
+    for n in tactile:
+        gaps |= np.abs(table[f"{n}_dt_ms"]) > s.tactile_period_ms(n) / 2
+    whole = ExportEpisode(
+        session=s,
+        source_index=index,
+        frames=frames,
+        t_s=table["gopro_t_s"],
+        tactile_index={n: table[f"{n}_index"] for n in tactile},
+        tactile_dt_ms={n: table[f"{n}_dt_ms"] for n in tactile},
+        tactile_gaps=int(gaps.sum()) if tactile else len(frames),
+    )
+    if s.widths is not None:
+        if len(s.widths[0]) == 0:
+            dropped.append(f"{s.session_id} episode {index}: no gripper width detected")
+            return []
+        whole.width = np.interp(whole.t_s, *s.widths)
+    if s.trajectory is None:
+        return [whole]
+    traj = s.trajectory
+    tracked = np.zeros(len(frames), bool)
+    inside = frames < len(traj.tracked)
+    tracked[inside] = traj.tracked[frames[inside]]
+    if not tracked.any():
+        dropped.append(f"{s.session_id} episode {index}: SLAM lost every frame")
+        return []
+    pose = np.zeros((len(frames), 6))
+    pose[tracked] = tcp_poses(traj, frames[tracked], options.cam_to_tcp_m)
+    first, last = np.flatnonzero(tracked)[[0, -1]]
+    runs = []
+    for run in _tracked_runs(tracked):
+        if run.stop - run.start < options.min_episode_frames:
+            dropped.append(
+                f"{s.session_id} episode {index}: a tracked run of {run.stop - run.start} "
+                f"frames (< {options.min_episode_frames})"
+            )
+            continue
+        runs.append(_slice(whole, run, pose, first, last))
+    return runs
+
+
+def _slice(e: ExportEpisode, run: slice, pose, first: int, last: int) -> ExportEpisode:
+    return ExportEpisode(
+        session=e.session,
+        source_index=e.source_index,
+        frames=e.frames[run],
+        t_s=e.t_s[run],
+        tactile_index={n: v[run] for n, v in e.tactile_index.items()},
+        tactile_dt_ms={n: v[run] for n, v in e.tactile_dt_ms.items()},
+        tactile_gaps=e.tactile_gaps,
+        tcp_pose=pose[run],
+        width=None if e.width is None else e.width[run],
+        demo_start_pose=pose[first],
+        demo_end_pose=pose[last],
+    )
+
+
+def plan_export(
+    session_dirs: list[Path],
+    fmt: ExportFormat,
+    which: EpisodeChoice | None = None,
+    options: ExportOptions | None = None,
+) -> ExportPlan:
+    """Load every session and choose the episodes; raises ExportError before any writing."""
+    options = options or ExportOptions()
+    which = which or fmt.default_episodes
+    if not session_dirs:
+        raise ExportError("no sessions given")
+    errors, sessions = [], []
+    for d in session_dirs:
+        try:
+            sessions.append(load_session(d, fmt.needs))
+        except ExportError as exc:
+            errors.append(str(exc))
+    if errors:
+        raise ExportError("; ".join(errors))
+    rates = {round(s.fps, 3) for s in sessions}
+    if len(rates) > 1:
+        raise ExportError(f"the sessions' GoPro frame rates differ ({sorted(rates)} fps)")
+    dropped: list[str] = []
+    episodes = [e for s in sessions for e in episodes_of(s, which, options, dropped)]
+    if not episodes:
+        detail = f" ({'; '.join(dropped)})" if dropped else ""
+        raise ExportError(f"no {'valid ' if which == 'valid' else ''}episode to export{detail}")
+    return ExportPlan(fmt, sessions, episodes, sessions[0].fps, dropped)

@@ -1,0 +1,56 @@
+"""What an export format declares, and the options every format takes."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Literal
+
+from pydantic import BaseModel, Field
+
+if TYPE_CHECKING:
+    from server.exports.plan import ExportPlan
+
+Progress = Callable[[float, str], None]
+EpisodeChoice = Literal["valid", "all"]
+# What a format may need from a session beyond sync + episodes: the SLAM trajectory, the
+# filter's verdicts, the gripper widths.
+Need = Literal["slam", "filter", "gripper"]
+
+
+class ExportOptions(BaseModel):
+    image_size: tuple[int, int] = Field((224, 224), description="GoPro images (width, height)")
+    tactile_size: tuple[int, int] = Field((224, 224), description="tactile images")
+    compression_level: int = Field(99, description="JPEG XL level (UMI's default)")
+    jpegxl_effort: int | None = Field(
+        None, ge=1, le=9, description="JPEG XL effort (None: libjxl's default, as UMI writes)"
+    )
+    mask_gripper: bool = Field(True, description="black out the gripper as UMI does")
+    mask_mirror: bool = Field(False, description="black out the side mirrors (UMI --no_mirror)")
+    workers: int = Field(0, description="decode processes (0: one per CPU)")
+    min_episode_frames: int = Field(24, description="tracked runs shorter than this are dropped")
+    # camera-to-TCP offset (metres, camera frame), UMI's: 0.086 down to the gripper's
+    # centre line, 0.01465 camera-to-mount + 0.205 mount-to-fingertip forward
+    cam_to_tcp_m: tuple[float, float, float] = (0.0, 0.086, 0.01465 + 0.205)
+    future_offset_s: float = Field(0.1, description="pretrain: the future frame's offset")
+    task: str = Field("", description="task text (LeRobot); default: the session's")
+
+
+class ExportStats(BaseModel):
+    episodes: int
+    frames: int
+    keys: list[str]
+
+
+@dataclass(frozen=True)
+class ExportFormat:
+    name: str
+    description: str
+    needs: tuple[Need, ...]
+    default_episodes: EpisodeChoice
+    is_file: bool  # the dataset is one file (a zip) rather than a folder
+    suffix: str  # what the name given to --out should end with (a hint only)
+    # (plan, destination, scratch folder, options, progress) -> what was written
+    write: Callable[[ExportPlan, Path, Path, ExportOptions, Progress], ExportStats]
+    train_hint: str = ""
