@@ -1,4 +1,4 @@
-"""`vitamin-server`: serve, import, token, process, sync-video."""
+"""`vitamin-server`: serve, import, token, process, sync-video, export, dataset."""
 
 from __future__ import annotations
 
@@ -190,6 +190,10 @@ def _progress() -> Progress:
         transient=not sys.stderr.isatty(),
     )
 
+
+from server.exports.commands import register as _register_exports  # noqa: E402
+
+_register_exports(app)  # export, dataset
 
 if __name__ == "__main__":
     app()

@@ -7,6 +7,8 @@ from server.jobs import JobContext, JobError
 JOB_KINDS: dict[str, str] = {
     "ingest": "server.pipeline.ingest:run_job",
     "process": "server.job_kinds:run_process",
+    "export": "server.exports.jobs:run_export_job",
+    "dataset": "server.exports.jobs:run_dataset_job",  # after process: grow named datasets
 }
 
 
