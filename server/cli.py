@@ -193,7 +193,7 @@ def _progress() -> Progress:
 
 from server.exports.commands import register as _register_exports  # noqa: E402
 
-_register_exports(app)  # export, dataset
+_register_exports(app, sys.modules[__name__])  # export, dataset
 
 if __name__ == "__main__":
     app()

@@ -4,12 +4,25 @@ from __future__ import annotations
 
 from datetime import datetime
 from pathlib import Path
+from types import ModuleType
 
 import typer
 
-from server.cli import DataOpt, _fail, _progress, _settings
-
 dataset_app = typer.Typer(help="Named datasets that grow as sessions are processed")
+DataOpt = typer.Option(None, "--data", help="data root (default $VITAMIN_DATA or ./vitamin-data)")
+_cli: ModuleType | None = None  # server.cli, for its settings, progress bar and failure line
+
+
+def _fail(message: str) -> None:
+    _cli._fail(message)
+
+
+def _progress():
+    return _cli._progress()
+
+
+def _settings(data: Path | None):
+    return _cli._settings(data)
 
 
 def export(
@@ -128,6 +141,8 @@ def _build(root, name: str) -> None:
         typer.echo(f"dataset {name}: {result.path} ({s.episodes} episodes, {s.frames} frames)")
 
 
-def register(app: typer.Typer) -> None:
+def register(app: typer.Typer, cli: ModuleType) -> None:
+    global _cli
+    _cli = cli
     app.command("export")(export)
     app.add_typer(dataset_app, name="dataset")

@@ -43,8 +43,8 @@ def test_lerobot_layout(exports):
     assert info["features"]["observation.state"]["shape"] == [7]
     assert info["features"]["observation.images.gopro"]["dtype"] == "video"
     assert info["features"]["observation.images.tactile_left"]["shape"] == [64, 64, 3]
-    for rel in ("meta/stats.json", "meta/tasks.parquet",
-                "meta/episodes/chunk-000/file-000.parquet", "data/chunk-000/file-000.parquet"):  # fmt: skip
+    files = ["meta/stats.json", "meta/tasks.parquet", "meta/episodes/chunk-000/file-000.parquet"]
+    for rel in [*files, "data/chunk-000/file-000.parquet"]:
         assert (root / rel).is_file(), rel
     tasks = pd.read_parquet(root / "meta" / "tasks.parquet")
     assert list(tasks.index) == ["ViTaMIn demonstration"] and list(tasks.task_index) == [0]

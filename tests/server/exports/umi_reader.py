@@ -50,7 +50,7 @@ def load_into_memory(path) -> zarr.Group:
         root = zarr.group(store=mem)
         zarr.copy_store(zip_store, mem, source_path="/meta", dest_path="/meta")
         root.create_group("data", overwrite=True)
-        for key in src["data"].keys():
+        for key in src["data"]:  # noqa: SIM118  (a zarr group)
             zarr.copy_store(zip_store, mem, source_path=f"/data/{key}", dest_path=f"/data/{key}")
     for _, arr in root["data"].arrays():
         assert arr.shape[0] == root["meta"]["episode_ends"][-1]
