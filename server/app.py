@@ -8,6 +8,7 @@ from contextlib import asynccontextmanager
 from fastapi import FastAPI, Request
 from fastapi.responses import JSONResponse
 
+from server.api import exports as exports_api
 from server.api import sessions as sessions_api
 from server.api import uploads as uploads_api
 from server.catalog import Catalog
@@ -16,7 +17,7 @@ from server.context import ServerContext
 from server.errors import ServiceError
 from server.jobs import EmbeddedExecutor, Executor
 from server.storage import DataRoot
-from server.web import pages, sync_page
+from server.web import exports_page, pages, sync_page
 
 log = logging.getLogger(__name__)
 
@@ -56,9 +57,11 @@ def create_app(settings: ServerSettings | None = None, executor: Executor | None
     app.add_exception_handler(ServiceError, _service_error)
     app.include_router(sessions_api.router)
     app.include_router(uploads_api.router)
+    app.include_router(exports_api.router)
     app.include_router(pages.router)
     app.mount("/static", pages.static, name="static")
     app.include_router(sync_page.router)
+    app.include_router(exports_page.router)
 
     @app.get("/healthz", include_in_schema=False)
     def healthz() -> dict[str, str]:

@@ -46,6 +46,7 @@ class Dataset(BaseModel):
     created_at: datetime
     last_build: DatasetBuild | None = None
     last_error: str | None = None
+    options: ExportOptions = Field(default_factory=ExportOptions)
 
 
 def dataset_dir(root: DataRoot, name: str) -> Path:
@@ -82,15 +83,22 @@ def list_datasets(root: DataRoot) -> list[Dataset]:
 
 
 def create(
-    root: DataRoot, name: str, fmt: str, task: str, device: str | None, since: datetime | None
+    root: DataRoot,
+    name: str,
+    fmt: str,
+    task: str,
+    device: str | None,
+    since: datetime | None,
+    options: ExportOptions | None = None,
 ) -> Dataset:
     get_format(fmt)
     if (dataset_dir(root, name) / DEFINITION).exists():
         raise ExportError(f"a dataset named {name!r} exists")
     if since is not None and since.tzinfo is None:
         since = since.replace(tzinfo=UTC)
+    options = (options or ExportOptions()).model_copy(update={"task": task})
     ds = Dataset(name=name, format=fmt, task=task, device=device, since=since,
-                 created_at=datetime.now(UTC))  # fmt: skip
+                 created_at=datetime.now(UTC), options=options)  # fmt: skip
     save(root, ds)
     return ds
 
@@ -135,7 +143,7 @@ def build(root: DataRoot, name: str, progress: Progress | None = None) -> Export
             export_path(root, ds),
             episodes="valid",
             force=True,
-            options=ExportOptions(task=ds.task),
+            options=ds.options,
             progress=progress,
         )
     except ExportError as exc:

@@ -35,7 +35,7 @@ def run_export_job(ctx: JobContext) -> str:
             out,
             episodes=p.get("episodes"),
             force=bool(p.get("force", False)),
-            options=ExportOptions(task=p.get("task", "")),
+            options=ExportOptions(**{**p.get("options", {}), "task": p.get("task", "")}),
             progress=ctx.progress,
         )
     except (ExportError, KeyError, ValueError) as exc:

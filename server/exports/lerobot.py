@@ -19,8 +19,6 @@ import json
 from pathlib import Path
 
 import numpy as np
-import pyarrow as pa
-import pyarrow.parquet as pq
 
 from server.exports.frames import Sink, plan_blocks, render_blocks, spool_tactile
 from server.exports.images import settings_of, tactile_names
@@ -102,12 +100,17 @@ def _pixel_stats(acc: np.ndarray, pixels: int, frames: int) -> dict:
             "std": shape(std), "count": [frames]}  # fmt: skip
 
 
-def _fixed(values: np.ndarray) -> pa.Array:
+def _fixed(values: np.ndarray):
+    import pyarrow as pa
+
     flat = pa.array(values.astype(np.float32).reshape(-1))
     return pa.FixedSizeListArray.from_arrays(flat, values.shape[1])
 
 
 def write_data(root: Path, plan: ExportPlan, states: list[np.ndarray], fps: int) -> dict:
+    import pyarrow as pa  # the export extra
+    import pyarrow.parquet as pq
+
     state = np.concatenate(states)
     action = np.concatenate([np.concatenate([s[1:], s[-1:]]) for s in states])
     frame_index = np.concatenate([np.arange(len(s)) for s in states])
@@ -226,6 +229,8 @@ def _episode_row(index: int, length: int, start: int, task: str) -> dict:
 
 def _write_meta(root: Path, plan, rows, task, feats, stats, fps) -> None:
     import pandas as pd
+    import pyarrow as pa
+    import pyarrow.parquet as pq
 
     meta = root / "meta"
     (meta / "episodes" / "chunk-000").mkdir(parents=True, exist_ok=True)

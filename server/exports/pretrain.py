@@ -13,7 +13,6 @@ import numpy as np
 
 from server.exports.images import episode_ends, write_images
 from server.exports.plan import ExportPlan
-from server.exports.replay_buffer import ReplayBufferWriter, verify
 from server.exports.spec import ExportFormat, ExportOptions, ExportStats, Progress
 
 
@@ -30,6 +29,8 @@ def future_index(ends: np.ndarray, offset_steps: int) -> np.ndarray:
 def write_pretrain(
     plan: ExportPlan, dest: Path, scratch: Path, options: ExportOptions, progress: Progress
 ) -> ExportStats:
+    from server.exports.replay_buffer import ReplayBufferWriter, verify  # the export extra
+
     ends = episode_ends(plan)
     offset = max(1, round(options.future_offset_s * plan.fps))
     writer = ReplayBufferWriter(dest, ends)

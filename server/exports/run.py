@@ -185,6 +185,9 @@ def export_sessions(
         write_atomic(partial / "provenance.json", prov.model_dump_json(indent=2).encode())
         _move_into_place(dest, out, partial)
         os.replace(partial / "provenance.json", provenance_path(out))
+    except ImportError as exc:
+        raise ExportError(f"the export extra is not installed ({exc}): pip install "
+                          "'vitamin[export]'") from exc  # fmt: skip
     except OSError as exc:
         if exc.errno == errno.ENOSPC:
             raise ExportError(f"disk full while writing {out.name}; nothing was kept") from exc

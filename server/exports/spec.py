@@ -7,7 +7,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Literal
 
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, Field, conint
+
+Side = conint(ge=16, le=4096)
 
 if TYPE_CHECKING:
     from server.exports.plan import ExportPlan
@@ -20,21 +22,27 @@ Need = Literal["slam", "filter", "gripper"]
 
 
 class ExportOptions(BaseModel):
-    image_size: tuple[int, int] = Field((224, 224), description="GoPro images (width, height)")
-    tactile_size: tuple[int, int] = Field((224, 224), description="tactile images")
-    compression_level: int = Field(99, description="JPEG XL level (UMI's default)")
+    image_size: tuple[Side, Side] = Field((224, 224), description="GoPro images (width, height)")
+    tactile_size: tuple[Side, Side] = Field((224, 224), description="tactile images")
+    compression_level: int = Field(99, ge=-1, le=100, description="JPEG XL level (UMI's)")
     jpegxl_effort: int | None = Field(
         None, ge=1, le=9, description="JPEG XL effort (None: libjxl's default, as UMI writes)"
     )
     mask_gripper: bool = Field(True, description="black out the gripper as UMI does")
     mask_mirror: bool = Field(False, description="black out the side mirrors (UMI --no_mirror)")
-    workers: int = Field(0, description="decode processes (0: one per CPU)")
-    min_episode_frames: int = Field(24, description="tracked runs shorter than this are dropped")
+    workers: int = Field(0, ge=0, le=256, description="decode processes (0: one per CPU)")
+    min_episode_frames: int = Field(
+        24, ge=1, le=100_000, description="tracked runs shorter than this are dropped"
+    )
     # camera-to-TCP offset (metres, camera frame), UMI's: 0.086 down to the gripper's
     # centre line, 0.01465 camera-to-mount + 0.205 mount-to-fingertip forward
-    cam_to_tcp_m: tuple[float, float, float] = (0.0, 0.086, 0.01465 + 0.205)
-    future_offset_s: float = Field(0.1, description="pretrain: the future frame's offset")
-    task: str = Field("", description="task text (LeRobot); default: the session's")
+    cam_to_tcp_m: tuple[float, float, float] = Field(
+        (0.0, 0.086, 0.01465 + 0.205), description="camera-to-TCP offset (m, camera frame)"
+    )
+    future_offset_s: float = Field(
+        0.1, ge=0, le=60, description="pretrain: the future frame's offset"
+    )
+    task: str = Field("", max_length=500, description="task text (LeRobot); default: the session's")
 
 
 class ExportStats(BaseModel):

@@ -14,7 +14,6 @@ import numpy as np
 
 from server.exports.images import episode_ends, write_images
 from server.exports.plan import ExportPlan
-from server.exports.replay_buffer import ReplayBufferWriter, verify
 from server.exports.spec import ExportFormat, ExportOptions, ExportStats, Progress
 
 
@@ -35,6 +34,8 @@ def lowdim_arrays(plan: ExportPlan) -> dict[str, np.ndarray]:
 def write_umi(
     plan: ExportPlan, dest: Path, scratch: Path, options: ExportOptions, progress: Progress
 ) -> ExportStats:
+    from server.exports.replay_buffer import ReplayBufferWriter, verify  # the export extra
+
     writer = ReplayBufferWriter(dest, episode_ends(plan))
     try:
         lowdim = lowdim_arrays(plan)

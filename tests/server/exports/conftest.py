@@ -4,9 +4,12 @@ from __future__ import annotations
 
 import pytest
 
-from server.exports.run import export_sessions
-from server.exports.spec import ExportOptions
-from synth.processed_session import build_processed_session, copy_processed_session
+for _module in ("zarr", "imagecodecs", "pyarrow", "pandas"):
+    pytest.importorskip(_module, reason="the export extra is not installed (pip install .[export])")
+
+from server.exports.run import export_sessions  # noqa: E402
+from server.exports.spec import ExportOptions  # noqa: E402
+from synth.processed_session import build_processed_session, copy_processed_session  # noqa: E402
 
 # small images and a fast JPEG XL effort keep the tests quick; the layout is the same
 OPTIONS = ExportOptions(
