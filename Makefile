@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: install test demo serve bench lint device-install browser clean
+.PHONY: install test test-export demo serve bench lint device-install browser clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -26,6 +26,17 @@ browser:
 
 test: $(STAMP) browser
 	$(BIN)/python -m pytest -q
+
+# LeRobot's own reader for the LeRobot export's read-back test: lerobot 0.4.4 pins
+# torch<2.11 and torchvision<0.26, so it gets its own venv (about 3 min, 8.3 GB, from PyPI).
+LEROBOT_VENV := .venv-lerobot
+$(LEROBOT_VENV)/.installed:
+	test -x $(LEROBOT_VENV)/bin/python || $(PYTHON) -m venv $(LEROBOT_VENV)
+	$(LEROBOT_VENV)/bin/python -m pip install --quiet 'lerobot==0.4.4'
+	touch $@
+
+test-export: $(STAMP) $(LEROBOT_VENV)/.installed
+	$(BIN)/python -m pytest -q tests/server/exports/test_lerobot_readback.py
 
 demo: $(STAMP)
 	$(BIN)/python scripts/demo.py
@@ -58,4 +69,4 @@ device-install:
 	done
 
 clean:
-	rm -rf $(VENV) demo-output .pytest_cache
+	rm -rf $(VENV) $(LEROBOT_VENV) demo-output .pytest_cache
