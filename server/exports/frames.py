@@ -86,7 +86,8 @@ class BlockOut:
     tactile: dict[str, list[bytes]] = field(default_factory=dict)
     pieces: dict[str, str] = field(default_factory=dict)  # mp4: camera -> file
     checksum: int = 0  # none: a sum over the images, so the work cannot be skipped
-    # mp4: per camera, per channel (sum, sum of squares, min, max) of pixels in [0, 1]
+    # mp4: per camera, per channel (sum, sum of squares, min, max) of pixels in [0, 1], over
+    # every 4th row and column
     pixel_stats: dict[str, np.ndarray] = field(default_factory=dict)
 
 
@@ -250,10 +251,15 @@ def _tactile_images(block: Block, settings: ImageSettings) -> dict[str, list[np.
         return {}
     fd = os.open(block.spool, os.O_RDONLY)
     try:
-        return {
-            n: [tactile_image(os.pread(fd, ln, off), settings.tactile_size) for off, ln in refs]
-            for n, refs in block.tactile.items()
-        }
+        out = {}
+        for n, refs in block.tactile.items():
+            # the tactile cameras run slower than the GoPro: a frame repeats; decode it once
+            images = {
+                ref: tactile_image(os.pread(fd, ref[1], ref[0]), settings.tactile_size)
+                for ref in dict.fromkeys(refs)
+            }
+            out[n] = [images[ref] for ref in refs]
+        return out
     finally:
         os.close(fd)
 
@@ -268,7 +274,7 @@ def render_block(block: Block, settings: ImageSettings, sink: Sink) -> BlockOut:
 
         codec = umi_compressor(sink.level, sink.effort)
         out.gopro = [codec.encode(img) for img in _decode_block(block, settings)]
-        out.tactile = {n: [codec.encode(img) for img in imgs] for n, imgs in tactile.items()}
+        out.tactile = {n: _encode_once(codec, imgs) for n, imgs in tactile.items()}
     elif sink.kind == "mp4":
         from server.exports.video import write_piece
 
@@ -287,9 +293,18 @@ def render_block(block: Block, settings: ImageSettings, sink: Sink) -> BlockOut:
     return out
 
 
+def _encode_once(codec, images: list[np.ndarray]) -> list[bytes]:
+    """Encoded images; a repeated image (the same array) is encoded once."""
+    done: dict[int, bytes] = {}
+    for img in images:
+        if id(img) not in done:
+            done[id(img)] = codec.encode(img)
+    return [done[id(img)] for img in images]
+
+
 def _accumulate(images: Iterator[np.ndarray], acc: np.ndarray) -> Iterator[np.ndarray]:
     for img in images:
-        x = img.reshape(-1, 3).astype(np.float64) / 255.0
+        x = img[::4, ::4].reshape(-1, 3).astype(np.float64) / 255.0  # every 16th pixel
         acc[0] += x.sum(0)
         acc[1] += (x * x).sum(0)
         acc[2] = np.minimum(acc[2], x.min(0))

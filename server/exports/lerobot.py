@@ -207,7 +207,8 @@ def write_lerobot(
         videos.close()
     for n in names:
         w, h = sizes[n]
-        stats[CAMERA_KEYS[n]] = _pixel_stats(pixels[n], plan.frames * w * h, plan.frames)
+        sampled = plan.frames * len(range(0, w, 4)) * len(range(0, h, 4))
+        stats[CAMERA_KEYS[n]] = _pixel_stats(pixels[n], sampled, plan.frames)
     _write_meta(dest, plan, rows, task, features(sizes, fps), stats, fps)
     keys = ["observation.state", "action", *(CAMERA_KEYS[n] for n in names)]
     return ExportStats(episodes=len(plan.episodes), frames=plan.frames, keys=keys)

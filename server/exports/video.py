@@ -18,7 +18,9 @@ from server.exports.errors import ExportError
 
 CODEC = "libx264"
 GOP = 2  # LeRobot's default: random access at every other frame
-OPTIONS = {"preset": "veryfast", "crf": "23", "bf": "0", "g": str(GOP), "keyint_min": "1"}
+# one thread: the workers are the parallelism
+OPTIONS = {"preset": "veryfast", "crf": "23", "bf": "0", "g": str(GOP), "keyint_min": "1",
+           "threads": "1"}  # fmt: skip
 
 
 def write_piece(images: Iterable[np.ndarray], path: Path, size: tuple[int, int], fps: int) -> str:

@@ -30,7 +30,7 @@ def _wait_job(live, client, job_id):
 def test_export_job_list_download_and_page(server):
     live, session = server
     with live.client(live.user_token) as c:
-        options = OPTIONS.model_dump(mode="json")
+        options = OPTIONS.model_copy(update={"workers": 1}).model_dump(mode="json")
         r = c.post("/api/v1/exports", json={"format": "pretrain", "name": "pre",
                    "session_ids": [session.session_id], "options": options})  # fmt: skip
         assert r.status_code == 202, r.text
@@ -56,8 +56,12 @@ def test_export_job_list_download_and_page(server):
 def test_a_dataset_is_built_by_its_job(server):
     live, session = server
     with live.client(live.user_token) as c:
-        body = {"name": "grasp", "format": "umi", "task": "pick the cube",
-                "options": OPTIONS.model_dump(mode="json")}  # fmt: skip
+        body = {
+            "name": "grasp",
+            "format": "umi",
+            "task": "pick the cube",
+            "options": OPTIONS.model_copy(update={"workers": 1}).model_dump(mode="json"),
+        }
         r = c.post("/api/v1/datasets", json=body)
         assert r.status_code == 202, r.text
         assert _wait_job(live, c, r.json()["id"])["state"] == "done"

@@ -19,9 +19,11 @@ from synth.processed_session import write_filter
 
 from .conftest import OPTIONS
 
+IN_PROCESS = OPTIONS.model_copy(update={"workers": 1})  # no worker start-up: faster here
+
 
 def _export(session, fmt, out, **kw):
-    return export_sessions([session.session_dir], fmt, out, options=OPTIONS, **kw)
+    return export_sessions([session.session_dir], fmt, out, options=IN_PROCESS, **kw)
 
 
 def test_missing_slam_and_filter_are_named(private, tmp_path):

@@ -1,0 +1,138 @@
+"""Export benchmark (issue 8): frames per second of each format on a synthetic processed
+session, against the limit measured in the same run, and peak memory at two lengths.
+
+    python -m bench.bench_export [--quick] [--lengths 60,120] [--workers N] [--runs ...]
+
+The limit is the same frames of the same plan decoded and resized (GoPro frame through
+UMI's mask/crop/resize, both tactile JPEGs decoded and resized) in the same worker
+processes, with nothing encoded or written. Peak memory is the largest sum of the resident
+sizes of the exporting process and its workers, sampled every 20 ms.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import os
+import shutil
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import psutil
+
+from server.exports.frames import Sink, plan_blocks, render_blocks, spool_tactile
+from server.exports.images import settings_of, tactile_names
+from server.exports.plan import plan_export
+from server.exports.registry import get_format
+from server.exports.run import export_sessions
+from server.exports.spec import ExportOptions
+from synth.gopro_session import SessionSpec
+from synth.processed_session import build_processed_session
+
+GOPRO_SIZE = (960, 720)
+
+
+def session_spec(length_s: float) -> SessionSpec:
+    """Sync phases of 8 s at both ends; 10 s episodes with 1 s pauses between them."""
+    episodes, t = [], 10.0
+    while t + 10.0 < length_s - 10.0:
+        episodes.append((t, t + 10.0))
+        t += 11.0
+    return SessionSpec(
+        seed=5, duration_s=length_s, phase_s=8.0, gopro_size=GOPRO_SIZE, drift_ppm=30.0,
+        episodes=tuple(episodes), chapter_frames=4000,
+    )  # fmt: skip
+
+
+class PeakRss:
+    """Largest summed RSS of this process and its children while running."""
+
+    def __init__(self) -> None:
+        self.peak, self._stop = 0, threading.Event()
+        self._me = psutil.Process()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        while not self._stop.wait(0.02):
+            total = 0
+            for p in [self._me, *self._me.children(recursive=True)]:
+                with contextlib.suppress(psutil.Error):
+                    total += p.memory_info().rss
+            self.peak = max(self.peak, total)
+
+    def __enter__(self) -> PeakRss:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join()
+
+
+def limit_fps(session_dir: Path, options: ExportOptions, scratch: Path) -> float:
+    plan = plan_export([session_dir], get_format("pretrain"), "all", options)
+    spool = spool_tactile(plan, scratch)
+    blocks = [b for bs in plan_blocks(plan, spool, scratch, tactile_names(plan)) for b in bs]
+    t0 = time.perf_counter()
+    n = sum(o.count for o in render_blocks(blocks, settings_of(options), Sink("none"),
+                                           options.workers))  # fmt: skip
+    return n / (time.perf_counter() - t0)
+
+
+def run_format(session_dir: Path, fmt: str, out: Path, options: ExportOptions) -> dict:
+    with PeakRss() as rss:
+        t0 = time.perf_counter()
+        result = export_sessions([session_dir], fmt, out, episodes="all", force=True,
+                                 options=options)  # fmt: skip
+        dt = time.perf_counter() - t0
+    frames = result.provenance.stats.frames
+    return {"fps": frames / dt, "frames": frames, "mb": result.bytes / 1e6, "rss": rss.peak / 1e6}
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--quick", action="store_true", help="30 s and 60 s sessions")
+    ap.add_argument("--lengths", default="", help="session lengths in s, comma separated")
+    ap.add_argument("--workers", type=int, default=0)
+    ap.add_argument("--runs", default="umi,umi-e3,pretrain,lerobot", help="which exports")
+    args = ap.parse_args(argv if argv is not None else [])
+    lengths = [float(x) for x in args.lengths.split(",") if x] or (
+        [30.0, 60.0] if args.quick else [60.0, 120.0]
+    )
+    workers = args.workers or os.cpu_count() or 1
+    base = ExportOptions(workers=workers)
+    e3 = base.model_copy(update={"jpegxl_effort": 3})  # same size, about 3x faster encoding
+    known = {"umi": ("umi", base), "umi-e3": ("umi", e3), "pretrain": ("pretrain", base),
+             "pretrain-e3": ("pretrain", e3), "lerobot": ("lerobot", base)}  # fmt: skip
+    runs = [known[r] for r in args.runs.split(",")]
+    print(f"GoPro {GOPRO_SIZE[0]}x{GOPRO_SIZE[1]} 59.94 fps, tactile 80x60 JPEG at 30 fps, "
+          f"224x224 output, {workers} worker processes")  # fmt: skip
+    tmp = Path(tempfile.mkdtemp(prefix="bench-export-"))
+    try:
+        for length in lengths:
+            root = tmp / f"root-{length:.0f}"
+            t0 = time.perf_counter()
+            session = build_processed_session(root, session_spec(length), invalid=())
+            print(f"\n{length:.0f} s session: built in {time.perf_counter() - t0:.0f} s")
+            scratch = tmp / f"scratch-{length:.0f}"
+            scratch.mkdir()
+            limit = limit_fps(session.session_dir, base, scratch)
+            print(f"  limit (decode + resize, nothing written): {limit:7.1f} frames/s")
+            for fmt, options in runs:
+                label = fmt + (f" (effort {options.jpegxl_effort})" * bool(options.jpegxl_effort))
+                target = tmp / f"{fmt}-{length:.0f}" / "dataset"
+                r = run_format(session.session_dir, fmt, target, options)
+                print(f"  {label:<17} {r['fps']:7.1f} frames/s = {r['fps'] / limit:4.2f} of the "
+                      f"limit; {r['frames']} frames, {r['mb']:6.1f} MB, peak RSS "
+                      f"{r['rss']:6.0f} MB")  # fmt: skip
+                shutil.rmtree(target.parent)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    import sys
+
+    main(sys.argv[1:])
