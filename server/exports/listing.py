@@ -54,8 +54,11 @@ def list_exports(root: DataRoot) -> list[ExportView]:
 
 def export_path(root: DataRoot, name: str) -> Path:
     """The export named `name` (a path under exports/ from `list_exports`)."""
-    path = (root.exports / name).resolve()
-    if root.exports.resolve() not in path.parents or PARTIAL in name:
+    try:
+        path = (root.exports / name).resolve()
+    except (OSError, ValueError) as exc:  # a NUL byte, a loop of links
+        raise ExportError(f"not an export: {name!r}") from exc
+    if root.exports.resolve() not in path.parents or PARTIAL in name or "\0" in name:
         raise ExportError(f"not an export: {name!r}")
     if not path.exists() or not path.with_name(path.name + SUFFIX).exists():
         raise ExportError(f"no export named {name!r}")

@@ -219,7 +219,7 @@ def episodes_of(
 def _cut(s, index, table, options, dropped) -> list[ExportEpisode]:
     frames = table["gopro_frame"].astype(np.int64)
     tactile = [n for n in TACTILE if f"{n}_index" in table]
-    gaps = np.zeros(len(frames), bool)
+    gaps = np.ones(len(frames), bool) if not tactile else np.zeros(len(frames), bool)
     for n in tactile:
         gaps |= np.abs(table[f"{n}_dt_ms"]) > s.tactile_period_ms(n) / 2
     whole = ExportEpisode(
@@ -229,7 +229,7 @@ def _cut(s, index, table, options, dropped) -> list[ExportEpisode]:
         t_s=table["gopro_t_s"],
         tactile_index={n: table[f"{n}_index"] for n in tactile},
         tactile_dt_ms={n: table[f"{n}_dt_ms"] for n in tactile},
-        tactile_gaps=int(gaps.sum()) if tactile else len(frames),
+        tactile_gaps=int(gaps.sum()),
     )
     if s.widths is not None:
         if len(s.widths[0]) == 0:
@@ -256,11 +256,11 @@ def _cut(s, index, table, options, dropped) -> list[ExportEpisode]:
                 f"frames (< {options.min_episode_frames})"
             )
             continue
-        runs.append(_slice(whole, run, pose, first, last))
+        runs.append(_slice(whole, run, pose, first, last, int(gaps[run].sum())))
     return runs
 
 
-def _slice(e: ExportEpisode, run: slice, pose, first: int, last: int) -> ExportEpisode:
+def _slice(e: ExportEpisode, run: slice, pose, first: int, last: int, gaps: int) -> ExportEpisode:
     return ExportEpisode(
         session=e.session,
         source_index=e.source_index,
@@ -268,7 +268,7 @@ def _slice(e: ExportEpisode, run: slice, pose, first: int, last: int) -> ExportE
         t_s=e.t_s[run],
         tactile_index={n: v[run] for n, v in e.tactile_index.items()},
         tactile_dt_ms={n: v[run] for n, v in e.tactile_dt_ms.items()},
-        tactile_gaps=e.tactile_gaps,
+        tactile_gaps=gaps,
         tcp_pose=pose[run],
         width=None if e.width is None else e.width[run],
         demo_start_pose=pose[first],
