@@ -68,7 +68,7 @@ def create_app(settings: ServerSettings | None = None, executor: Executor | None
 
 
 async def _service_error(request: Request, exc: ServiceError) -> JSONResponse:
-    headers = {}
+    headers = dict(exc.headers)
     if request.url.path.startswith(uploads_api.router.prefix):
         headers.update(uploads_api.TUS_HEADERS)
     return JSONResponse({"detail": exc.message}, status_code=exc.status, headers=headers)

@@ -6,13 +6,18 @@ from __future__ import annotations
 class ServiceError(Exception):
     status = 400
 
-    def __init__(self, message: str) -> None:
+    def __init__(self, message: str, headers: dict[str, str] | None = None) -> None:
         super().__init__(message)
         self.message = message
+        self.headers = headers or {}
 
 
 class BadInput(ServiceError):
     status = 400
+
+
+class Unauthorized(ServiceError):
+    status = 401  # no token, or not a valid one
 
 
 class Forbidden(ServiceError):

@@ -13,10 +13,11 @@ import secrets
 from dataclasses import dataclass
 from typing import Literal
 
-from fastapi import HTTPException, Request
+from fastapi import Request
 from pydantic import BaseModel
 
 from server.catalog import Catalog, Token, now
+from server.errors import Forbidden, Unauthorized
 from shared.manifest import SAFE_NAME_PATTERN
 
 COOKIE_NAME = "vitamin_token"
@@ -103,15 +104,16 @@ def token_from_request(request: Request) -> str | None:
 
 
 def authenticate(request: Request) -> Principal:
-    """FastAPI dependency: the caller, or 401 with the reason."""
+    """FastAPI dependency: the caller, or 401 with the reason.
+
+    Raised as a `ServiceError`, so the app's handler answers it like every other error
+    (with `Tus-Resumable` on the upload routes)."""
     token = token_from_request(request)
     if not token:
-        raise HTTPException(
-            401, "missing bearer token (Authorization: Bearer vtm_...)", _challenge()
-        )
+        raise Unauthorized("missing bearer token (Authorization: Bearer vtm_...)", _challenge())
     principal = verify_token(request.app.state.catalog, token)
     if principal is None:
-        raise HTTPException(401, "invalid or revoked token", _challenge())
+        raise Unauthorized("invalid or revoked token", _challenge())
     return principal
 
 
@@ -121,11 +123,5 @@ def _challenge() -> dict[str, str]:
 
 def require_user(principal: Principal) -> None:
     if not principal.is_user:
-        raise HTTPException(403, "this needs a user token; device tokens only upload sessions")
+        raise Forbidden("this needs a user token; device tokens only upload sessions")
 
-
-def require_access(principal: Principal, device_id: str) -> None:
-    if not principal.may_access(device_id):
-        raise HTTPException(
-            403, f"device {principal.name!r} may not touch sessions of device {device_id!r}"
-        )

@@ -61,7 +61,7 @@ def still_up(srv):
         assert c.get("/healthz").status_code == 200
 
 
-def test_missing_or_wrong_token(srv, session):
+def test_missing_or_wrong_token(srv, session, tus):
     sid = session[1].session_id
     for token in (None, "vtm_0000000000000000_wrongwrongwrongwrongwrong", "garbage"):
         with srv.client(token) as c:
@@ -75,6 +75,12 @@ def test_missing_or_wrong_token(srv, session):
                 r = c.request(method, path, content=b"{}")
                 assert r.status_code == 401, (method, path, r.text)
                 assert "token" in _detail(r)
+                assert r.headers["WWW-Authenticate"].startswith("Bearer")
+            # tus clients read Tus-Resumable on every answer of the upload routes
+            r = tus.create(c, sid, "segment_0001.mcap", 10)
+            assert r.status_code == 401 and r.headers["Tus-Resumable"] == "1.0.0"
+            r = c.head("/api/v1/uploads/0123abcd", headers=tus.TUS)
+            assert r.status_code == 401 and r.headers["Tus-Resumable"] == "1.0.0"
 
 
 def test_device_cannot_touch_another_devices_session(srv, session, tus):
@@ -93,7 +99,7 @@ def test_device_cannot_touch_another_devices_session(srv, session, tus):
     with srv.client(srv.other_token) as c:
         assert c.head(location, headers=tus.TUS).status_code == 403
         r = tus.patch(c, location, 0, (session_dir / "segment_0001.mcap").read_bytes())
-        assert r.status_code == 403
+        assert r.status_code == 403 and r.headers["Tus-Resumable"] == "1.0.0"
     with srv.client(srv.device_token) as c:
         assert c.head(location, headers=tus.TUS).headers["Upload-Offset"] == "0"
 
