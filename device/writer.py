@@ -60,9 +60,14 @@ class _Syncer:
 
     def wait(self) -> None:
         """Block until no fsync is in flight (before the file is closed); re-raise its error."""
-        self._idle.wait()
+        self.settle()
         if self.error is not None:
             raise self.error
+
+    def settle(self) -> None:
+        """Block until no fsync is in flight. Its error, if any, was already reported: the
+        error sticks, and re-raising it would keep a failed writer from closing its file."""
+        self._idle.wait()
 
     def shutdown(self) -> None:
         self._pool.shutdown(wait=True)
@@ -174,11 +179,12 @@ class WriterThread(threading.Thread):
         log.info("new segment %s", self._segment.path.name)
 
     def _close_segment(self) -> None:
-        segment, self._segment = self._segment, None
+        segment = self._segment
         if segment is None:
             return
-        self._syncer.wait()
+        self._syncer.wait()  # if this raises, _abandon_segment still finds the segment open
         segment.close()
+        self._segment = None
         done = self.clock.now_ns()
         self.latencies_ns.extend(done - t for t in self._unflushed)
         self._unflushed.clear()
@@ -188,7 +194,7 @@ class WriterThread(threading.Thread):
         segment, self._segment = self._segment, None
         if segment is not None:
             try:
-                self._syncer.wait()
+                self._syncer.settle()
                 segment.close()
                 self._hashing.append(self._hasher.submit(self._record, segment.path))
             except Exception as exc:  # left for recovery to repair

@@ -9,7 +9,7 @@ import pytest
 from device.controls import Pattern
 from device.recorder import RecorderState
 from shared.manifest import read_manifest
-from shared.mcapio import is_complete, read_episode_events
+from shared.mcapio import file_sha256, is_complete, read_episode_events
 
 
 def test_disk_full_stops_episode_and_session(make_config, rig_factory, wait_for):
@@ -97,3 +97,46 @@ def test_disk_errors_end_the_session_cleanly(
     failing["on"] = False
     rig.press()  # a short press tries again
     wait_for(lambda: rig.recorder.state == RecorderState.SESSION, what="new session")
+
+
+@pytest.mark.parametrize("found_by", ["next flush", "session end"])
+def test_failed_fsync_still_closes_and_hashes_the_segment(
+    make_config, rig_factory, wait_for, monkeypatch, found_by
+):
+    """An fsync error of the background syncer ends the session; the open segment is still
+    closed (footer written) and its SHA-256 recorded, instead of being left for recovery.
+    The error is found by the writer's next flush, or by the close at the session's end."""
+    import threading
+
+    import device.writer
+
+    real_fsync = device.writer.os.fsync
+    injected = {"on": False, "count": 0}
+
+    def fsync(fd):
+        if injected["on"] and threading.current_thread().name.startswith("fsync"):
+            injected["count"] += 1
+            raise OSError(errno.EIO, "Input/output error (injected)")
+        return real_fsync(fd)
+
+    monkeypatch.setattr(device.writer.os, "fsync", fsync)
+    interval = 0.05 if found_by == "next flush" else 1.0
+    rig = rig_factory(make_config(thresholds={"flush_interval_s": interval}))
+    rig.recorder.start()
+    rig.press()
+    wait_for(lambda: rig.frames("sync") > 5, what="frames")
+    injected["on"] = True
+    wait_for(lambda: injected["count"] > 0, what="an fsync to fail")
+    if found_by == "session end":
+        rig.recorder.shutdown()  # well before the next flush, 1 s later
+    wait_for(lambda: rig.recorder.finished, what="the session to end")
+    manifest = rig.recorder.finished[-1]
+    expected_reason = "Input/output error" if found_by == "next flush" else "shutdown"
+    assert expected_reason in manifest.end_reason
+    session_dir = rig.config.data_dir / manifest.session_id
+    stored = read_manifest(session_dir)
+    on_disk = sorted(p.name for p in session_dir.glob("segment_*.mcap"))
+    assert [s.file for s in stored.segments] == on_disk
+    for seg in stored.segments:
+        assert is_complete(session_dir / seg.file)
+        assert seg.sha256 == file_sha256(session_dir / seg.file)
