@@ -13,7 +13,7 @@ from rich.console import Console
 from rich.progress import Progress, SpinnerColumn, TextColumn
 
 from device.config import ConfigError, DeviceConfig, load_config
-from shared.manifest import MANIFEST_NAME, manifest_json_schema
+from shared.manifest import MANIFEST_NAME, manifest_json_schema, write_atomic
 from shared.mcapio import SegmentError, repair_segment
 
 app = typer.Typer(
@@ -183,7 +183,7 @@ def cameras(
         if write_config.exists() and not force:
             _fail(f"{write_config} exists (use --force to overwrite)")
         write_config.parent.mkdir(parents=True, exist_ok=True)
-        write_config.write_text(config_skeleton(found))
+        write_atomic(write_config, config_skeleton(found).encode())
         err.print(f"wrote {write_config} ({len(found)} camera(s))")
 
 

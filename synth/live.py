@@ -240,13 +240,33 @@ def upload_demo(
     if report.errors:
         srv.stop()
         raise RuntimeError(f"upload failed: {report.errors[0]}")
-    deadline = time.monotonic() + timeout_s
-    headers = {"Authorization": f"Bearer {user}"}
-    for m in manifests:
-        while time.monotonic() < deadline:
-            status = httpx.get(f"{srv.url}/api/v1/sessions/{m.session_id}", headers=headers).json()
-            if status["status"] in ("verified", "invalid"):
-                break
-            time.sleep(0.3)
+    try:
+        _wait_until_checked(srv.url, user, [m.session_id for m in manifests], timeout_s)
+    except BaseException:
+        srv.stop()
+        raise
     urls = [f"{srv.url}/sessions/{m.session_id}" for m in manifests]
     return UploadDemo(server=srv, user_token=user, session_urls=urls, report=report)
+
+
+def _wait_until_checked(url: str, token: str, session_ids: list[str], timeout_s: float) -> None:
+    """Wait until the server has verified (or found invalid) every session; raise
+    TimeoutError naming those still unchecked, with their last status, at the deadline."""
+    deadline = time.monotonic() + timeout_s
+    headers = {"Authorization": f"Bearer {token}"}
+    last: dict[str, str] = {}
+    while True:
+        for sid in session_ids:
+            if last.get(sid) not in ("verified", "invalid"):
+                r = httpx.get(f"{url}/api/v1/sessions/{sid}", headers=headers, timeout=30)
+                last[sid] = r.json()["status"] if r.status_code == 200 else f"HTTP {r.status_code}"
+        waiting = {sid: st for sid, st in last.items() if st not in ("verified", "invalid")}
+        if not waiting:
+            return
+        if time.monotonic() >= deadline:
+            shown = ", ".join(f"{sid} ({st})" for sid, st in waiting.items())
+            raise TimeoutError(
+                f"after {timeout_s:.0f} s the server had not verified {len(waiting)} "
+                f"session(s): {shown}"
+            )
+        time.sleep(0.3)

@@ -13,7 +13,7 @@ import numpy as np
 import simplejpeg
 from pydantic import BaseModel, Field
 
-from shared.manifest import SessionManifest, read_manifest
+from shared.manifest import SessionManifest, read_manifest, write_atomic
 from shared.mcapio import ScanResult, iter_records, read_episode_events, read_images
 
 log = logging.getLogger(__name__)
@@ -90,7 +90,7 @@ def index_session(
         last_ns=max((s.last_ns for s in streams if s.last_ns), default=None),
         problems=problems + _episode_problems(manifest),
     )
-    (derived_dir / INDEX_NAME).write_text(index.model_dump_json(indent=2))
+    write_atomic(derived_dir / INDEX_NAME, index.model_dump_json(indent=2).encode())
     return index
 
 
@@ -170,7 +170,7 @@ def _write_thumbnail(jpeg: bytes, out: Path) -> str | None:
     h, w = img.shape[:2]
     small = cv2.resize(img, (THUMB_WIDTH, max(1, round(h * THUMB_WIDTH / w))))
     rgb = np.ascontiguousarray(small[:, :, ::-1])
-    out.write_bytes(simplejpeg.encode_jpeg(rgb, quality=80, colorspace="RGB"))
+    write_atomic(out, simplejpeg.encode_jpeg(rgb, quality=80, colorspace="RGB"))
     return out.name
 
 
