@@ -124,4 +124,3 @@ def _challenge() -> dict[str, str]:
 def require_user(principal: Principal) -> None:
     if not principal.is_user:
         raise Forbidden("this needs a user token; device tokens only upload sessions")
-
