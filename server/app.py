@@ -14,7 +14,9 @@ from server.catalog import Catalog
 from server.config import ServerSettings
 from server.context import ServerContext
 from server.errors import ServiceError
+from server.job_kinds import JOB_KINDS
 from server.jobs import EmbeddedExecutor, Executor
+from server.sessions import release_unfinished_checks
 from server.storage import DataRoot
 from server.web import pages, sync_page
 
@@ -29,13 +31,14 @@ def create_app(settings: ServerSettings | None = None, executor: Executor | None
     catalog = Catalog(settings.resolved_database_url())
     version = catalog.migrate()
     executor = executor or EmbeddedExecutor(
-        catalog, root, workers=settings.job_workers, lease_s=settings.job_lease_s
+        catalog, root, JOB_KINDS, workers=settings.job_workers, lease_s=settings.job_lease_s
     )
     ctx = ServerContext(settings=settings, root=root, catalog=catalog, executor=executor)
 
     @asynccontextmanager
     async def lifespan(_app: FastAPI):
         uploads_api.expire_stale_uploads(ctx, settings.upload_expiry_days * 86400)
+        release_unfinished_checks(catalog)
         executor.start()
         log.info("serving data root %s (catalog version %d)", root.root, version)
         yield

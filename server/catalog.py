@@ -9,6 +9,7 @@ from __future__ import annotations
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
+from enum import StrEnum
 
 from sqlalchemy import (
     BigInteger,
@@ -27,6 +28,40 @@ from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, sess
 
 def now() -> float:
     return time.time()
+
+
+class SessionState(StrEnum):
+    """A recording's way through the server (`sessions.status`)."""
+
+    RECEIVING = "receiving"  # manifest in, segments arriving
+    COMPLETE = "complete"  # the final manifest's segments are all accepted; ingest queued
+    VERIFIED = "verified"  # ingest found every stream and segment whole
+    INVALID = "invalid"  # ingest found problems (shown on the session page)
+
+
+class FileKind(StrEnum):
+    SEGMENT = "segment"  # segment_NNNN.mcap from the recorder
+    GOPRO = "gopro"  # a GoPro chapter (.MP4)
+
+
+class FileState(StrEnum):
+    PENDING = "pending"  # named by the manifest, not received yet
+    CHECKING = "checking"  # a GoPro file received and being checked; its name is taken
+    ACCEPTED = "accepted"  # in raw/, SHA-256 recorded
+
+
+class UploadState(StrEnum):
+    OPEN = "open"
+    DONE = "done"
+    FAILED = "failed"  # rejected when finished (checksum, not MCAP, not a video, conflict)
+    TERMINATED = "terminated"  # deleted by the client, or expired
+
+
+class JobState(StrEnum):
+    QUEUED = "queued"
+    RUNNING = "running"
+    DONE = "done"
+    FAILED = "failed"
 
 
 class Base(DeclarativeBase):
@@ -51,8 +86,7 @@ class SessionRow(Base):
     ended_at: Mapped[str | None] = mapped_column(String(40), nullable=True)
     duration_s: Mapped[float | None] = mapped_column(Float, nullable=True)
     episodes: Mapped[int] = mapped_column(Integer, default=0)
-    # receiving -> complete (every segment accepted) -> verified | invalid
-    status: Mapped[str] = mapped_column(String(16), default="receiving")
+    status: Mapped[str] = mapped_column(String(16), default=SessionState.RECEIVING)
     created_at: Mapped[float] = mapped_column(Float, default=now)
     updated_at: Mapped[float] = mapped_column(Float, default=now, onupdate=now)
 
@@ -62,12 +96,12 @@ class FileRow(Base):
     __table_args__ = (UniqueConstraint("session_id", "kind", "name"),)
     id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
     session_id: Mapped[str] = mapped_column(ForeignKey("sessions.id"), index=True)
-    kind: Mapped[str] = mapped_column(String(16))  # "segment" | "gopro"
+    kind: Mapped[str] = mapped_column(String(16))  # FileKind
     name: Mapped[str] = mapped_column(String(96))
     bytes: Mapped[int] = mapped_column(BigInteger)
     expected_sha256: Mapped[str | None] = mapped_column(String(64), nullable=True)
     sha256: Mapped[str | None] = mapped_column(String(64), nullable=True)
-    state: Mapped[str] = mapped_column(String(16), default="pending")  # pending | accepted
+    state: Mapped[str] = mapped_column(String(16), default=FileState.PENDING)
     accepted_at: Mapped[float | None] = mapped_column(Float, nullable=True)
     meta_json: Mapped[str | None] = mapped_column(Text, nullable=True)  # GoPro metadata
 
@@ -80,7 +114,7 @@ class Upload(Base):
     name: Mapped[str] = mapped_column(String(96))
     length: Mapped[int] = mapped_column(BigInteger)
     offset: Mapped[int] = mapped_column(BigInteger, default=0)
-    state: Mapped[str] = mapped_column(String(16), default="open")  # open | done | failed
+    state: Mapped[str] = mapped_column(String(16), default=UploadState.OPEN)
     error: Mapped[str | None] = mapped_column(Text, nullable=True)
     token_id: Mapped[str] = mapped_column(String(32))
     created_at: Mapped[float] = mapped_column(Float, default=now)
@@ -92,7 +126,7 @@ class Job(Base):
     id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
     kind: Mapped[str] = mapped_column(String(32))
     session_id: Mapped[str | None] = mapped_column(String(96), nullable=True, index=True)
-    state: Mapped[str] = mapped_column(String(16), default="queued", index=True)
+    state: Mapped[str] = mapped_column(String(16), default=JobState.QUEUED, index=True)
     progress: Mapped[float] = mapped_column(Float, default=0.0)
     message: Mapped[str] = mapped_column(Text, default="")
     attempts: Mapped[int] = mapped_column(Integer, default=0)

@@ -18,6 +18,8 @@ from server.catalog import Catalog
 from server.config import ServerSettings
 from server.errors import ServiceError
 from server.gopro import group_recordings
+from server.job_kinds import JOB_KINDS
+from server.jobs import JobQueue
 from server.security import Principal
 from server.sessions import accept_gopro, accept_segment, file_kind, put_manifest
 from server.storage import DataRoot
@@ -50,6 +52,7 @@ def import_session(
     root = DataRoot(settings.data).init()
     catalog = Catalog(settings.resolved_database_url())
     catalog.migrate()
+    queue = JobQueue(JOB_KINDS, settings.job_max_attempts)  # a running server polls for them
     try:
         manifest = read_manifest(session_dir)
     except (OSError, ValueError, ValidationError) as exc:
@@ -65,13 +68,13 @@ def import_session(
     total = sum(p.stat().st_size for p in files + chapters)
     done = 0
     try:
-        put_manifest(catalog, root, CLI, manifest.session_id, manifest)
+        put_manifest(catalog, root, CLI, manifest.session_id, manifest, queue)
         for p in files + chapters:
             part, sha = _stage(root, p, _reporter(report, done, total, p.name))
             accept = accept_segment if p in files else accept_gopro
-            accept(catalog, root, manifest.session_id, p.name, part, sha)
+            accept(catalog, root, manifest.session_id, p.name, part, sha, queue)
             done += p.stat().st_size
-        view = put_manifest(catalog, root, CLI, manifest.session_id, manifest)
+        view = put_manifest(catalog, root, CLI, manifest.session_id, manifest, queue)
     except ServiceError as exc:
         raise ImportFailed(exc.message) from exc
     finally:

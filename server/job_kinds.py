@@ -1,12 +1,18 @@
-"""The job kinds the server runs, by name, and the processing job's entry point."""
+"""The job kinds the server runs, by name, and the processing job's entry point.
+
+An entry is "module:function" (a kind queued by hand or by the server), or a `JobKind`
+that follows another kind: the executor queues it when that one succeeds for a verified
+session holding the files it needs (server.jobs.queue_followers).
+"""
 
 from __future__ import annotations
 
-from server.jobs import JobContext, JobError
+from server.catalog import FileKind
+from server.jobs import JobContext, JobError, JobKind, KindTable
 
-JOB_KINDS: dict[str, str] = {
+JOB_KINDS: KindTable = {
     "ingest": "server.pipeline.ingest:run_job",
-    "process": "server.job_kinds:run_process",
+    "process": JobKind("server.job_kinds:run_process", follows="ingest", needs=(FileKind.GOPRO,)),
 }
 
 

@@ -4,7 +4,12 @@ The embedded executor keeps its queue in the catalog's `jobs` table and runs job
 process pool inside the server. A running job holds a lease that its worker renews; a job
 whose worker died (crash, server killed) loses the lease and is queued again, up to
 `max_attempts`. An exception raised by the job itself fails it at once (it would fail
-again). Job functions are named in `server.job_kinds.JOB_KINDS`.
+again). The server's job kinds are listed in `server.job_kinds.JOB_KINDS` (this module
+does not import it: the executor is handed its table).
+
+A kind may follow another (`JobKind.follows`): when a job of the followed kind is done for
+a verified session, the follow-ups whose needed files (`JobKind.needs`) the session holds
+are queued; a follow-up is queued again when such a file arrives later.
 """
 
 from __future__ import annotations
@@ -23,9 +28,18 @@ from pathlib import Path
 from typing import Any, Protocol
 
 from sqlalchemy import select, update
-from sqlalchemy.orm import Session
+from sqlalchemy.orm import Session as DbSession
 
-from server.catalog import Catalog, Job, now
+from server.catalog import (
+    Catalog,
+    FileRow,
+    FileState,
+    Job,
+    JobState,
+    SessionRow,
+    SessionState,
+    now,
+)
 from server.storage import DataRoot
 
 log = logging.getLogger(__name__)
@@ -33,6 +47,41 @@ log = logging.getLogger(__name__)
 
 class JobError(RuntimeError):
     """A job cannot do its work; the message is shown to the user."""
+
+
+@dataclass(frozen=True)
+class JobKind:
+    """A job kind: its function, and what it follows.
+
+    `run` is "module:function" (the function takes a `JobContext`, returns a message). A
+    follow-up (`follows` set) is queued by the executor, never by hand-written chains."""
+
+    run: str
+    follows: str | None = None  # the kind whose success for a session queues this one
+    needs: tuple[str, ...] = ()  # file kinds (catalog.FileKind) the session must hold
+
+
+KindTable = Mapping[str, "str | JobKind"]  # a plain "module:function" is a kind that follows none
+
+
+def job_kind(kinds: KindTable, name: str) -> JobKind:
+    if name not in kinds:
+        raise JobError(f"unknown job kind {name!r}")
+    entry = kinds[name]
+    return entry if isinstance(entry, JobKind) else JobKind(run=entry)
+
+
+@dataclass(frozen=True)
+class JobQueue:
+    """How a service queues jobs: the kinds, the attempts each gets (the server's setting
+    `job_max_attempts`), and the executor's wake-up."""
+
+    kinds: KindTable
+    max_attempts: int = 3
+    wake: Callable[[], None] = lambda: None
+
+    def add(self, db: DbSession, kind: str, session_id: str | None, **params: Any) -> Job:
+        return enqueue(db, kind, session_id, self.max_attempts, params or None)
 
 
 class Executor(Protocol):
@@ -43,7 +92,7 @@ class Executor(Protocol):
 
 
 def enqueue(
-    s: Session,
+    db: DbSession,
     kind: str,
     session_id: str | None,
     max_attempts: int = 3,
@@ -56,11 +105,11 @@ def enqueue(
     `params` (JSON-serialisable) reach the job function as `JobContext.params`.
     """
     params_json = json.dumps(dict(params), sort_keys=True) if params else None
-    existing = s.scalars(
+    existing = db.scalars(
         select(Job).where(
             Job.kind == kind,
             Job.session_id == session_id,
-            Job.state == "queued",
+            Job.state == JobState.QUEUED,
             Job.params_json == params_json if params_json else Job.params_json.is_(None),
         )
     ).first()
@@ -70,11 +119,11 @@ def enqueue(
         kind=kind,
         session_id=session_id,
         max_attempts=max_attempts,
-        message="queued",
+        message=JobState.QUEUED,
         params_json=params_json,
     )
-    s.add(job)
-    s.flush()
+    db.add(job)
+    db.flush()
     log.info("job %d queued: %s %s", job.id, kind, session_id or "")
     return job
 
@@ -95,11 +144,56 @@ class JobContext:
         self.report(max(0.0, min(1.0, float(fraction))), message)
 
 
-def resolve(kinds: Mapping[str, str], kind: str) -> Callable[[JobContext], str]:
-    if kind not in kinds:
-        raise JobError(f"unknown job kind {kind!r}")
-    module, _, attr = kinds[kind].partition(":")
+def resolve(kinds: KindTable, kind: str) -> Callable[[JobContext], str]:
+    module, _, attr = job_kind(kinds, kind).run.partition(":")
     return getattr(importlib.import_module(module), attr)
+
+
+def queue_followers(
+    db: DbSession,
+    kinds: KindTable,
+    session_id: str,
+    max_attempts: int,
+    finished: str | None = None,
+    arrived: str | None = None,
+) -> list[Job]:
+    """Queue the follow-ups that are now due for a session: those of the kind `finished`
+    (a job of it just succeeded), or those needing the file kind `arrived` (one was just
+    accepted) whose followed kind has already succeeded. Only for verified sessions.
+
+    Call it after the write that triggers it, in the same transaction: SQLite then orders
+    it against the other trigger, so a file that arrives while the followed job finishes
+    is seen by one of the two."""
+    row = db.get(SessionRow, session_id, populate_existing=True)
+    if row is None or row.status != SessionState.VERIFIED:
+        return []
+    held = set(
+        db.scalars(
+            select(FileRow.kind).where(
+                FileRow.session_id == session_id, FileRow.state == FileState.ACCEPTED
+            )
+        )
+    )
+    queued = []
+    for name in kinds:
+        kind = job_kind(kinds, name)
+        if kind.follows is None or not set(kind.needs) <= held:
+            continue
+        if finished is not None and kind.follows != finished:
+            continue
+        if arrived is not None and (
+            arrived not in kind.needs or not _succeeded(db, kind.follows, session_id)
+        ):
+            continue
+        queued.append(enqueue(db, name, session_id, max_attempts))
+    return queued
+
+
+def _succeeded(db: DbSession, kind: str, session_id: str) -> bool:
+    done = select(Job.id).where(
+        Job.kind == kind, Job.session_id == session_id, Job.state == JobState.DONE
+    )
+    return db.scalars(done.limit(1)).first() is not None
 
 
 # --- worker side (runs in a pool process) ----------------------------------------------
@@ -113,11 +207,11 @@ def _catalog(url: str) -> Catalog:
     return _worker_catalogs[url]
 
 
-def run_job(job_id: int, db_url: str, data_root: str, lease_s: float, kinds: dict) -> None:
+def work_on_job(job_id: int, db_url: str, data_root: str, lease_s: float, kinds: dict) -> None:
     """Pool entry point: run one claimed job to its end, renewing its lease meanwhile."""
     catalog = _catalog(db_url)
-    with catalog.session() as s:
-        job = s.get(Job, job_id)
+    with catalog.session() as db:
+        job = db.get(Job, job_id)
         kind, session_id = job.kind, job.session_id
         params = json.loads(job.params_json) if job.params_json else {}
     stop = threading.Event()
@@ -127,21 +221,21 @@ def run_job(job_id: int, db_url: str, data_root: str, lease_s: float, kinds: dic
     ctx = JobContext(job_id, kind, session_id, DataRoot(Path(data_root)), catalog, reporter, params)
     try:
         message = resolve(kinds, kind)(ctx) or "done"
-        _finish(catalog, job_id, "done", message, None)
+        _finish(catalog, job_id, JobState.DONE, message, None, kinds)
     except Exception as exc:  # the job's own failure: record it, do not retry
         reason = str(exc) or type(exc).__name__
         log.debug("job %d failed:\n%s", job_id, traceback.format_exc())
-        _finish(catalog, job_id, "failed", reason, f"{type(exc).__name__}: {reason}")
+        _finish(catalog, job_id, JobState.FAILED, reason, f"{type(exc).__name__}: {reason}")
     finally:
         stop.set()
 
 
 def _heartbeat(catalog: Catalog, job_id: int, lease_s: float, stop: threading.Event) -> None:
     while not stop.wait(lease_s / 3):
-        with catalog.session() as s:
-            s.execute(
+        with catalog.session() as db:
+            db.execute(
                 update(Job)
-                .where(Job.id == job_id, Job.state == "running")
+                .where(Job.id == job_id, Job.state == JobState.RUNNING)
                 .values(lease_until=now() + lease_s)
             )
 
@@ -158,20 +252,32 @@ class _Reporter:
         if t - self._last < 0.5 and fraction < 1.0:
             return
         self._last = t
-        with self.catalog.session() as s:
-            s.execute(
+        with self.catalog.session() as db:
+            db.execute(
                 update(Job)
-                .where(Job.id == self.job_id, Job.state == "running")
+                .where(Job.id == self.job_id, Job.state == JobState.RUNNING)
                 .values(progress=fraction, message=message[:500], lease_until=t + self.lease_s)
             )
 
 
-def _finish(catalog: Catalog, job_id: int, state: str, message: str, error: str | None) -> None:
-    with catalog.session() as s:
+def _finish(
+    catalog: Catalog,
+    job_id: int,
+    state: JobState,
+    message: str,
+    error: str | None,
+    kinds: KindTable | None = None,
+) -> None:
+    """Record the job's end; a success queues its follow-ups in the same transaction."""
+    with catalog.session() as db:
         values = {"state": state, "message": message[:2000], "error": error, "finished_at": now()}
-        if state == "done":
+        if state == JobState.DONE:
             values["progress"] = 1.0
-        s.execute(update(Job).where(Job.id == job_id, Job.state == "running").values(**values))
+        running = (Job.id == job_id) & (Job.state == JobState.RUNNING)
+        ended = db.execute(update(Job).where(running).values(**values)).rowcount
+        job = db.get(Job, job_id)
+        if ended and state == JobState.DONE and kinds is not None and job.session_id:
+            queue_followers(db, kinds, job.session_id, job.max_attempts, finished=job.kind)
     log.info("job %d %s: %s", job_id, state, message.splitlines()[0] if message else "")
 
 
@@ -185,16 +291,14 @@ class EmbeddedExecutor:
         self,
         catalog: Catalog,
         root: DataRoot,
+        kinds: KindTable,
         workers: int = 2,
         lease_s: float = 60.0,
-        kinds: Mapping[str, str] | None = None,
         poll_s: float = 1.0,
     ) -> None:
-        from server.job_kinds import JOB_KINDS
-
         self.catalog, self.root = catalog, root
         self.workers, self.lease_s, self.poll_s = workers, lease_s, poll_s
-        self.kinds = dict(kinds if kinds is not None else JOB_KINDS)
+        self.kinds = dict(kinds)
         self._pool: ProcessPoolExecutor | None = None
         self._inflight: dict[int, Future] = {}
         self._lock = threading.Lock()
@@ -212,9 +316,12 @@ class EmbeddedExecutor:
         self._stop.set()
         self._wake.set()
         self._thread.join(timeout=10)
-        if self._pool is not None:
-            self._kill_pool(self._pool)
-        self._release(list(self._inflight))
+        with self._lock:
+            pool, self._pool = self._pool, None
+            inflight = list(self._inflight)
+        if pool is not None:
+            self._kill_pool(pool)
+        self._release(inflight)
 
     def _new_pool(self) -> ProcessPoolExecutor:
         ctx = multiprocessing.get_context("spawn")
@@ -240,41 +347,52 @@ class EmbeddedExecutor:
     def _reap(self) -> None:
         """Jobs whose lease ran out lost their worker: queue them again or give up."""
         t = now()
-        with self.catalog.session() as s:
-            expired = s.scalars(
-                select(Job).where(Job.state == "running", Job.lease_until < t)
+        with self.catalog.session() as db:
+            expired = db.scalars(
+                select(Job).where(Job.state == JobState.RUNNING, Job.lease_until < t)
             ).all()
             for job in expired:
-                if job.id in self._inflight and not self._inflight[job.id].done():
+                with self._lock:
+                    future = self._inflight.get(job.id)
+                if future is not None and not future.done():
                     continue  # still ours and alive; its heartbeat is late, not lost
                 if job.attempts < job.max_attempts:
-                    job.state, job.message = "queued", f"worker lost; retry {job.attempts + 1}"
+                    job.state = JobState.QUEUED
+                    job.message = f"worker lost; retry {job.attempts + 1}"
                     log.info("job %d lost its worker; queued again", job.id)
                 else:
-                    job.state, job.finished_at = "failed", t
+                    job.state, job.finished_at = JobState.FAILED, t
                     job.error = job.message = f"worker lost {job.attempts} times (crash?)"
                     log.info("job %d failed: %s", job.id, job.error)
 
     def _claim_all(self) -> None:
-        while len(self._inflight) < self.workers and not self._stop.is_set():
+        while self._busy() < self.workers and not self._stop.is_set():
             job_id = self._claim_one()
             if job_id is None:
                 return
-            self._submit(job_id)
+            try:
+                self._submit(job_id)
+            except Exception:
+                log.exception("job %d could not be started", job_id)
+                self._release([job_id])  # the reaper queues it again at once
+
+    def _busy(self) -> int:
+        with self._lock:
+            return len(self._inflight)
 
     def _claim_one(self) -> int | None:
-        with self.catalog.session() as s:
-            job_id = s.scalars(
-                select(Job.id).where(Job.state == "queued").order_by(Job.id).limit(1)
+        with self.catalog.session() as db:
+            job_id = db.scalars(
+                select(Job.id).where(Job.state == JobState.QUEUED).order_by(Job.id).limit(1)
             ).first()
             if job_id is None:
                 return None
             t = now()
-            claimed = s.execute(
+            claimed = db.execute(
                 update(Job)
-                .where(Job.id == job_id, Job.state == "queued")
+                .where(Job.id == job_id, Job.state == JobState.QUEUED)
                 .values(
-                    state="running",
+                    state=JobState.RUNNING,
                     attempts=Job.attempts + 1,
                     lease_until=t + self.lease_s,
                     started_at=t,
@@ -284,35 +402,47 @@ class EmbeddedExecutor:
         return job_id if claimed else None
 
     def _submit(self, job_id: int) -> None:
-        if self._pool is None:
-            self._pool = self._new_pool()
+        """Hand a claimed job to the pool. The pool is swapped under the lock, also by
+        `_done` on the pool's callback thread, so this never submits to a discarded pool."""
         args = (job_id, self.catalog.url, str(self.root.root), self.lease_s, self.kinds)
-        try:
-            future = self._pool.submit(run_job, *args)
-        except (BrokenProcessPool, RuntimeError):
-            self._pool = self._new_pool()
-            future = self._pool.submit(run_job, *args)
         with self._lock:
+            try:
+                future = self._live_pool().submit(work_on_job, *args)
+            except (BrokenProcessPool, RuntimeError):
+                self._pool = self._new_pool()
+                future = self._pool.submit(work_on_job, *args)
             self._inflight[job_id] = future
         future.add_done_callback(lambda f, j=job_id: self._done(j, f))
 
+    def _live_pool(self) -> ProcessPoolExecutor:
+        """The pool to submit to (called with the lock held)."""
+        if self._pool is None:
+            self._pool = self._new_pool()
+        return self._pool
+
     def _done(self, job_id: int, future: Future) -> None:
+        """Runs on the pool's callback thread."""
+        broken = not future.cancelled() and isinstance(future.exception(), BrokenProcessPool)
         with self._lock:
             self._inflight.pop(job_id, None)
+            if broken and self._pool is not None and not self._pool_alive(self._pool):
+                self._pool = None  # the next submit starts a new one
         if future.cancelled() or future.exception() is not None:
             # The worker process died (or the pool was shut down): let the reaper decide.
             log.info("job %d: worker process ended abnormally", job_id)
-            if isinstance(future.exception(), BrokenProcessPool):
-                self._pool = None
             self._release([job_id])
         self._wake.set()
+
+    @staticmethod
+    def _pool_alive(pool: ProcessPoolExecutor) -> bool:
+        return not getattr(pool, "_broken", False)
 
     def _release(self, job_ids: list[int]) -> None:
         if not job_ids:
             return
-        with self.catalog.session() as s:
-            s.execute(
+        with self.catalog.session() as db:
+            db.execute(
                 update(Job)
-                .where(Job.id.in_(job_ids), Job.state == "running")
+                .where(Job.id.in_(job_ids), Job.state == JobState.RUNNING)
                 .values(lease_until=0.0)
             )

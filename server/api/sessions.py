@@ -11,7 +11,6 @@ from sqlalchemy import select
 from server.catalog import Job
 from server.context import ServerContext, get_context
 from server.errors import NotFound, TooLarge
-from server.jobs import enqueue
 from server.security import Principal, authenticate, require_user
 from server.sessions import (
     FileView,
@@ -80,7 +79,7 @@ def upload_manifest(
     ctx: ServerContext = Depends(get_context),
 ) -> SessionView:
     """Create or update a session from its manifest (partial while recording, then final)."""
-    return put_manifest(ctx.catalog, ctx.root, principal, session_id, manifest, ctx.wake)
+    return put_manifest(ctx.catalog, ctx.root, principal, session_id, manifest, ctx.queue)
 
 
 @router.get("/sessions/{session_id}/files", response_model=list[FileView])
@@ -104,8 +103,8 @@ def queue_job(
     require_user(principal)
     with ctx.catalog.session() as s:
         get_session(s, principal, session_id)
-        view = job_view(enqueue(s, body.kind, session_id, ctx.settings.job_max_attempts))
-    ctx.wake()
+        view = job_view(ctx.queue.add(s, body.kind, session_id))
+    ctx.queue.wake()
     return view
 
 

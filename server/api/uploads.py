@@ -26,7 +26,7 @@ from fastapi import APIRouter, Depends, Header, Request, Response
 from sqlalchemy import select
 from starlette.requests import ClientDisconnect
 
-from server.catalog import SessionRow, Upload, now
+from server.catalog import FileKind, FileState, SessionRow, Upload, UploadState, now
 from server.context import ServerContext, get_context
 from server.errors import (
     BadInput,
@@ -143,7 +143,7 @@ def create_upload(
             name=name,
             length=upload_length,
             offset=upload_length if done else 0,
-            state="done" if done else "open",
+            state=UploadState.DONE if done else UploadState.OPEN,
             token_id=principal.token_id,
         )
         if not done:
@@ -170,11 +170,11 @@ def _check_free_space(ctx: ServerContext, length: int) -> None:
 
 def _already_have(s, session_id: str, kind: str, name: str, length: int, sha: str | None):
     """True when the file is already accepted (re-sending it is a no-op)."""
-    if kind == "segment":
+    if kind == FileKind.SEGMENT:
         expected = segment_expectation(s, session_id, name)
         if length != expected.bytes:
             raise Conflict(f"{name}: Upload-Length {length} but the manifest says {expected.bytes}")
-        return expected.state == "accepted"
+        return expected.state == FileState.ACCEPTED
     existing = accepted_file(s, session_id, kind, name)
     if existing is None:
         return False
@@ -199,7 +199,7 @@ def _load(ctx: ServerContext, principal: Principal, upload_id: str) -> Upload:
         row = s.get(SessionRow, upload.session_id)
         if row is None or not principal.may_access(row.device_id):
             raise Forbidden("this upload belongs to another device")
-        if upload.state in ("failed", "terminated"):
+        if upload.state in (UploadState.FAILED, UploadState.TERMINATED):
             raise Gone(f"upload {upload_id} {upload.state}: {upload.error or 'start again'}")
         return upload
 
@@ -233,7 +233,7 @@ def delete_upload(
     _check_version(tus_resumable)
     upload = _load(ctx, principal, upload_id)
     with ctx.catalog.session() as s:
-        s.get(Upload, upload.id).state = "terminated"
+        s.get(Upload, upload.id).state = UploadState.TERMINATED
     ctx.root.upload_part(upload.id).unlink(missing_ok=True)
     ctx.live.pop(upload.id, None)
     return Response(status_code=204, headers=TUS_HEADERS)
@@ -268,7 +268,7 @@ async def patch_upload(
     live = ctx.live.setdefault(upload_id, Live())
     async with live.lock:
         upload = await anyio.to_thread.run_sync(_load, ctx, principal, upload_id)
-        if upload.state == "done":
+        if upload.state == UploadState.DONE:
             return _offset_response(upload.length)  # already complete: nothing to write
         if upload_offset != upload.offset:
             raise Conflict(f"Upload-Offset {upload_offset} but the upload is at {upload.offset}")
@@ -416,10 +416,10 @@ def _store_offset(ctx: ServerContext, upload_id: str, offset: int) -> None:
 async def _finish(ctx: ServerContext, upload: Upload, live: Live) -> None:
     part = ctx.root.upload_part(upload.id)
     digest = live.sha.hexdigest()
-    accept = accept_segment if upload.kind == "segment" else accept_gopro
+    accept = accept_segment if upload.kind == FileKind.SEGMENT else accept_gopro
     try:
         await anyio.to_thread.run_sync(
-            accept, ctx.catalog, ctx.root, upload.session_id, upload.name, part, digest, ctx.wake
+            accept, ctx.catalog, ctx.root, upload.session_id, upload.name, part, digest, ctx.queue
         )
     except ServiceError as exc:
         await anyio.to_thread.run_sync(_fail, ctx, upload.id, exc.message)
@@ -431,7 +431,7 @@ async def _finish(ctx: ServerContext, upload: Upload, live: Live) -> None:
 def _fail(ctx: ServerContext, upload_id: str, reason: str) -> None:
     with ctx.catalog.session() as s:
         u = s.get(Upload, upload_id)
-        u.state, u.error = "failed", reason
+        u.state, u.error = UploadState.FAILED, reason
     ctx.root.upload_part(upload_id).unlink(missing_ok=True)
     ctx.live.pop(upload_id, None)
     log.info("upload %s rejected: %s", upload_id, reason)
@@ -440,7 +440,7 @@ def _fail(ctx: ServerContext, upload_id: str, reason: str) -> None:
 def _mark_done(ctx: ServerContext, upload_id: str) -> None:
     with ctx.catalog.session() as s:
         u = s.get(Upload, upload_id)
-        u.state, u.updated_at = "done", now()
+        u.state, u.updated_at = UploadState.DONE, now()
 
 
 def expire_stale_uploads(ctx: ServerContext, max_age_s: float) -> int:
@@ -448,10 +448,10 @@ def expire_stale_uploads(ctx: ServerContext, max_age_s: float) -> int:
     cutoff = now() - max_age_s
     with ctx.catalog.session() as s:
         stale = s.scalars(
-            select(Upload).where(Upload.state == "open", Upload.updated_at < cutoff)
+            select(Upload).where(Upload.state == UploadState.OPEN, Upload.updated_at < cutoff)
         ).all()
         for u in stale:
-            u.state, u.error = "terminated", "expired: no bytes for too long"
+            u.state, u.error = UploadState.TERMINATED, "expired: no bytes for too long"
             ctx.root.upload_part(u.id).unlink(missing_ok=True)
     if stale:
         log.info("%d unfinished uploads expired", len(stale))

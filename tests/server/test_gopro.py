@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+import hashlib
 import shutil
+import threading
+from concurrent.futures import ThreadPoolExecutor
 
+import httpx
 import pytest
 from tusclient.client import TusClient
 from tusclient.exceptions import TusCommunicationError
@@ -95,3 +99,52 @@ def test_gopro_upload_queues_processing_and_is_not_duplicated(server, tmp_path, 
     page.cookies.set("vitamin_token", server.user_token)
     html = page.get(f"/sessions/{sid}").text
     assert "GOPR0001.MP4" in html and "HD5.02.02.00.00" in html and "19:26:48:04" in html
+
+
+def _finish_together(tus, clients, locations, variants) -> list[httpx.Response]:
+    """Send the last byte of every upload at the same moment, one thread each."""
+    barrier = threading.Barrier(len(variants))
+
+    def finish(i: int) -> httpx.Response:
+        barrier.wait()
+        data = variants[i]
+        return tus.patch(clients[i], locations[i], len(data) - 1, data[-1:])
+
+    with ThreadPoolExecutor(len(variants)) as pool:
+        return list(pool.map(finish, range(len(variants))))
+
+
+def test_concurrent_uploads_of_one_name_one_wins(server, tmp_path, shared_data, tus):
+    """Two clients finish an upload of the same GoPro name at the same moment, with other
+    bytes: one is accepted, the other gets 409, and the file on disk is the winner's."""
+    pi = tmp_path / "pi"
+    sid = make_session(pi, segments=1, frames=4, seed=32).name
+    clip = (shared_data / "gopro" / "karma_hero5.mp4").read_bytes()
+    variants = [clip, clip + b"\0" * 4096]  # both readable videos, different SHA-256
+    with server.client(server.user_token) as c:
+        manifest = (pi / sid / "session.json").read_bytes()
+        headers = {"Content-Type": "application/json"}
+        assert c.put(f"/api/v1/sessions/{sid}/manifest", content=manifest, headers=headers)
+    for round_ in range(3):
+        name = f"GOPR{round_ + 10:04d}.MP4"
+        clients = [server.client(server.user_token) for _ in variants]
+        locations = []
+        for c, data in zip(clients, variants, strict=True):
+            r = tus.create(c, sid, name, len(data))
+            assert r.status_code == 201, r.text
+            location = r.headers["Location"]
+            assert tus.patch(c, location, 0, data[:-1]).status_code == 204
+            locations.append(location)
+        answers = _finish_together(tus, clients, locations, variants)
+        for c in clients:
+            c.close()
+        codes = sorted(r.status_code for r in answers)
+        assert codes == [204, 409], [(r.status_code, r.text) for r in answers]
+        loser = next(r for r in answers if r.status_code == 409)
+        assert name in loser.json()["detail"] and loser.headers["Tus-Resumable"] == "1.0.0"
+        with server.client(server.user_token) as c:
+            files = c.get(f"/api/v1/sessions/{sid}").json()["files"]
+        (row,) = [f for f in files if f["name"] == name]
+        stored = server.data_root / "sessions" / sid / "raw" / "gopro" / name
+        assert row["state"] == "accepted" and row["sha256"] == file_sha256(stored)
+        assert row["sha256"] in {hashlib.sha256(v).hexdigest() for v in variants}

@@ -7,9 +7,10 @@ import time
 from pathlib import Path
 
 import pytest
+from sqlalchemy import select
 
-from server.catalog import Catalog, Job
-from server.jobs import EmbeddedExecutor, enqueue
+from server.catalog import Catalog, FileKind, FileRow, FileState, Job, SessionRow, SessionState
+from server.jobs import EmbeddedExecutor, JobKind, enqueue, queue_followers
 from server.storage import DataRoot
 
 HELPERS = Path(__file__).resolve().parent
@@ -27,7 +28,7 @@ def setup(tmp_path, monkeypatch):
     root = DataRoot(tmp_path).init()
     catalog = Catalog(f"sqlite:///{tmp_path / 'catalog.sqlite'}")
     catalog.migrate()
-    executor = EmbeddedExecutor(catalog, root, workers=2, lease_s=3.0, kinds=KINDS, poll_s=0.2)
+    executor = EmbeddedExecutor(catalog, root, KINDS, workers=2, lease_s=3.0, poll_s=0.2)
     executor.start()
     yield catalog, executor
     executor.stop()
@@ -100,3 +101,69 @@ def test_same_job_is_not_queued_twice(setup):
         a = enqueue(s, "steps", "sess-1")
         b = enqueue(s, "steps", "sess-1")
         assert a.id == b.id
+
+
+CHAIN = {
+    "first": "jobhelpers:steps",
+    "then": JobKind("jobhelpers:steps", follows="first"),
+    "with_video": JobKind("jobhelpers:steps", follows="first", needs=(FileKind.GOPRO,)),
+}
+
+
+@pytest.fixture()
+def chain(tmp_path, monkeypatch):
+    monkeypatch.syspath_prepend(str(HELPERS))
+    root = DataRoot(tmp_path).init()
+    catalog = Catalog(f"sqlite:///{tmp_path / 'catalog.sqlite'}")
+    catalog.migrate()
+    with catalog.session() as db:
+        for sid, status in [("s-verified", SessionState.VERIFIED), ("s-bad", SessionState.INVALID)]:
+            db.add(SessionRow(id=sid, device_id="pi", started_at="2026-12-15T10:00:00Z"))
+            db.flush()
+            db.get(SessionRow, sid).status = status
+    executor = EmbeddedExecutor(catalog, root, CHAIN, workers=1, lease_s=3.0, poll_s=0.2)
+    executor.start()
+    yield catalog, executor
+    executor.stop()
+    catalog.dispose()
+
+
+def _jobs_of(catalog: Catalog, session_id: str) -> dict[str, Job]:
+    with catalog.session() as db:
+        return {j.kind: j for j in db.scalars(select(Job).where(Job.session_id == session_id))}
+
+
+def test_a_kind_that_follows_is_queued_when_its_leader_succeeds(chain):
+    catalog, executor = chain
+    with catalog.session() as db:
+        first = enqueue(db, "first", "s-verified", max_attempts=5).id
+        enqueue(db, "first", "s-bad")
+    executor.wake()
+    assert _wait_final(catalog, first).state == "done"
+    deadline = time.monotonic() + 60
+    while "then" not in _jobs_of(catalog, "s-verified") and time.monotonic() < deadline:
+        time.sleep(0.1)
+    jobs = _jobs_of(catalog, "s-verified")
+    assert _wait_final(catalog, jobs["then"].id).state == "done"
+    assert jobs["then"].max_attempts == 5  # the leader's attempts, i.e. the server's setting
+    assert "with_video" not in jobs  # needs a GoPro file the session does not hold
+    _wait_final(catalog, _jobs_of(catalog, "s-bad")["first"].id)
+    assert set(_jobs_of(catalog, "s-bad")) == {"first"}  # not verified: nothing follows
+
+    with catalog.session() as db:  # a GoPro file arrives later: what needs it is queued now
+        db.add(
+            FileRow(session_id="s-verified", kind=FileKind.GOPRO, name="GX010001.MP4",
+                    bytes=1, state=FileState.ACCEPTED)
+        )  # fmt: skip
+        db.flush()
+        queued = queue_followers(db, CHAIN, "s-verified", 4, arrived=FileKind.GOPRO)
+        assert [j.kind for j in queued] == ["with_video"] and queued[0].max_attempts == 4
+
+
+def test_the_kind_table_has_no_import_cycle():
+    """server.jobs is importable without server.job_kinds, which names the functions."""
+    import subprocess
+    import sys
+
+    code = "import server.jobs, sys; assert 'server.job_kinds' not in sys.modules"
+    subprocess.run([sys.executable, "-c", code], check=True)
