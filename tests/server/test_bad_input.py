@@ -301,3 +301,26 @@ def test_a_full_data_disk_refuses_uploads_with_507_and_the_device_keeps_its_data
             assert c.get("/healthz").status_code == 200
     finally:
         full.proc.stop()
+
+
+def test_racing_first_manifests_are_one_session(srv, tmp_path):
+    """Four clients send a new session's first manifest at once: no 5xx, one session."""
+    import threading
+    from concurrent.futures import ThreadPoolExecutor
+
+    session_dir = make_session(tmp_path, segments=1, frames=3, seed=23)
+    sid, body = session_dir.name, _body(session_dir)
+    barrier = threading.Barrier(4)
+
+    def put(_: int) -> int:
+        with srv.client(srv.device_token) as c:
+            barrier.wait()
+            return c.put(f"/api/v1/sessions/{sid}/manifest", content=body, headers=JSON)
+
+    with ThreadPoolExecutor(4) as pool:
+        answers = list(pool.map(put, range(4)))
+    assert all(r.status_code in (200, 409) for r in answers), [r.text for r in answers]
+    assert any(r.status_code == 200 for r in answers)
+    with srv.client(srv.user_token) as c:
+        assert [s["session_id"] for s in c.get("/api/v1/sessions").json()].count(sid) == 1
+        assert read_manifest(srv.data_root / "sessions" / sid / "raw") == read_manifest(session_dir)
