@@ -51,9 +51,9 @@ def _config(path: Path | None) -> DeviceConfig:
 @app.command()
 def record(config: Path | None = CONFIG_OPTION) -> None:
     """Run the recorder daemon (systemd Type=notify)."""
-    from device.daemon import run_daemon
+    from device.daemon import run_recorder_daemon
 
-    raise typer.Exit(run_daemon(_config(config)))
+    raise typer.Exit(run_recorder_daemon(_config(config)))
 
 
 @app.command()
@@ -92,7 +92,7 @@ def upload(
     """Upload finished segments and manifests to the server (daemon, systemd Type=notify)."""
     import logging
 
-    from device.uploader import run_daemon, upload_pending
+    from device.uploader import run_upload_daemon, upload_pending
 
     cfg = _config(config)
     if cfg.server.url is None or cfg.server.token is None:
@@ -105,7 +105,7 @@ def upload(
     }
     if not once:
         logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-        run_daemon(cfg.data_dir, url, token, **options)
+        run_upload_daemon(cfg.data_dir, url, token, **options)
         return
     with Progress(SpinnerColumn(), TextColumn("uploading"), console=err, transient=True):
         report = upload_pending(cfg.data_dir, url, token, **options)

@@ -45,7 +45,7 @@ def _summary(recorder: Recorder) -> str:
     return f"{status.state}{episode} {status.session_id or ''} {streams}".strip()
 
 
-def run_daemon(config: DeviceConfig) -> int:
+def run_recorder_daemon(config: DeviceConfig) -> int:
     setup_logging()
     recorder = Recorder(config)
     controls = _controls(config)

@@ -32,7 +32,7 @@ log = logging.getLogger(__name__)
 
 STATE_NAME = ".uploader-state.json"
 DEFAULT_CHUNK = 32 << 20  # bytes per PATCH: the server fsyncs each before acknowledging
-Progress = Callable[[str, int, int], None]  # (file, bytes sent, file size)
+UploadProgress = Callable[[str, int, int], None]  # (file, bytes sent, file size)
 
 
 class UploadError(RuntimeError):
@@ -169,7 +169,7 @@ def upload_file(
     sha256: str,
     chunk_size: int = DEFAULT_CHUNK,
     checksum: bool = False,
-    progress: Progress | None = None,
+    progress: UploadProgress | None = None,
 ) -> int:
     """Send one file with tus, resuming a stored upload URL; returns the bytes sent.
 
@@ -213,7 +213,7 @@ def upload_session(
     session_dir: Path,
     chunk_size: int = DEFAULT_CHUNK,
     report: UploadReport | None = None,
-    progress: Progress | None = None,
+    progress: UploadProgress | None = None,
     checksum: bool = False,
 ) -> bool:
     """Send what is new of one session; True once its final manifest's files are confirmed."""
@@ -264,7 +264,7 @@ def upload_pending(
     chunk_size: int = DEFAULT_CHUNK,
     delete_confirmed: bool = False,
     free_space_floor: int = 0,
-    progress: Progress | None = None,
+    progress: UploadProgress | None = None,
     checksum: bool = False,
 ) -> UploadReport:
     """Upload everything not yet confirmed, once; apply retention; return what happened.
@@ -344,7 +344,7 @@ def backlog(data_dir: Path) -> Backlog:
     return Backlog(sessions=sessions, files=files, bytes=size)
 
 
-def run_daemon(
+def run_upload_daemon(
     data_dir: Path,
     server_url: str,
     token: str,

@@ -40,6 +40,7 @@ from server.catalog import (
     SessionState,
     now,
 )
+from server.pipeline.stage import Progress
 from server.storage import DataRoot
 
 log = logging.getLogger(__name__)
@@ -137,7 +138,7 @@ class JobContext:
     session_id: str | None
     root: DataRoot
     catalog: Catalog
-    report: Callable[[float, str], None]
+    report: Progress
     params: dict[str, Any] = field(default_factory=dict)
 
     def progress(self, fraction: float, message: str = "") -> None:

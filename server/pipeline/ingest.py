@@ -5,7 +5,6 @@ frame rate over time and a thumbnail per stream, written to `derived/index.json`
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable
 from pathlib import Path
 
 import cv2
@@ -13,6 +12,7 @@ import numpy as np
 import simplejpeg
 from pydantic import BaseModel, Field
 
+from server.pipeline.stage import Progress
 from shared.manifest import SessionManifest, read_manifest, write_atomic
 from shared.mcapio import ScanResult, iter_records, read_episode_events, read_images
 
@@ -65,7 +65,7 @@ class _StreamScan:
 
 
 def index_session(
-    raw_dir: Path, derived_dir: Path, progress: Callable[[float, str], None] | None = None
+    raw_dir: Path, derived_dir: Path, progress: Progress | None = None
 ) -> SessionIndex:
     """Read every segment of `raw_dir`, write thumbnails and `index.json` into `derived_dir`."""
     manifest = read_manifest(raw_dir)

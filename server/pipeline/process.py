@@ -23,6 +23,7 @@ from pydantic import BaseModel, TypeAdapter, ValidationError
 from server.pipeline import gripper, stamps
 from server.pipeline.episodes import EPISODES_JSON, FRAMES_DIR, EpisodeRecord, run_episodes
 from server.pipeline.imu import IMU_JSON, IMU_NPZ, ImuError, ImuSummary, run_imu
+from server.pipeline.stage import Progress
 from server.pipeline.sync import (
     PLAUSIBLE_DRIFT_PPM,
     SYNC_JSON,
@@ -35,7 +36,6 @@ from server.pipeline.video import VideoError, frame_times, probe_chapters, sessi
 from shared.manifest import read_manifest
 from shared.mcapio import session_segments
 
-Progress = Callable[[float, str], None]
 # Bump a stage's version when its code changes what it writes.
 VERSIONS = {"sync": 2, "imu": 1, "episodes": 1, "gripper": 1}
 

@@ -31,7 +31,7 @@ class StageRefused(Exception):
     """The stage applies but cannot run on this input; the message says why."""
 
 
-Progress = Callable[[float, str], None]
+Progress = Callable[[float, str], None]  # (fraction 0..1, message): the one progress type
 
 
 @dataclass

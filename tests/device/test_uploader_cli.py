@@ -8,7 +8,7 @@ import subprocess
 import sys
 import threading
 
-from device.uploader import backlog, run_daemon
+from device.uploader import backlog, run_upload_daemon
 from synth.live import ServerProcess, free_port, live_server, make_session, mint_token
 
 
@@ -59,7 +59,7 @@ def test_daemon_retries_until_the_server_is_back(tmp_path):
     make_session(pi, segments=2, frames=5, seed=62)
     stop = threading.Event()
     daemon = threading.Thread(
-        target=run_daemon,
+        target=run_upload_daemon,
         args=(pi, f"http://127.0.0.1:{port}", token),
         kwargs={"poll_s": 0.2, "max_backoff_s": 1.0, "stop": stop},
         daemon=True,
