@@ -1,4 +1,4 @@
-"""The server's data root (DESIGN.md, "Contract: server data root and processing outputs").
+"""The server's data root (docs/contract.md, "Server data root").
 
 Every path under the root is built here from validated names, so no request can reach
 outside it.

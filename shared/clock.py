@@ -1,4 +1,4 @@
-"""The session clock (DESIGN.md, "Contract: clock").
+"""The session clock (docs/contract.md, "Clock").
 
 Session time = CLOCK_MONOTONIC + (realtime - monotonic sampled once at session start):
 it reads like wall time but never jumps when NTP steps the realtime clock.

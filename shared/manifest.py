@@ -1,4 +1,4 @@
-"""The session manifest `session.json` (DESIGN.md, "Contract: session on disk").
+"""The session manifest `session.json` (docs/contract.md, "Manifest").
 
 Readers ignore fields they don't know (`extra="allow"`), so a newer recorder's manifest
 still loads in an older server and keeps its extra fields when rewritten.

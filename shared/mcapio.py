@@ -1,4 +1,4 @@
-"""MCAP segment writing, reading and salvage (DESIGN.md, "Contract: MCAP channels").
+"""MCAP segment writing, reading and salvage (docs/contract.md, "MCAP channels").
 
 Segments are chunked (~1 MiB chunks, no compression: JPEG does not compress). The writer
 can close the open chunk and fsync on demand, so a crash loses only the unflushed tail;

@@ -1,4 +1,4 @@
-"""The sync-marker sequence (DESIGN.md, "Contract: sync markers").
+"""The sync-marker sequence (docs/contract.md, "Sync markers").
 
 One `DICT_4X4_1000` marker (ids 100-999) at a time, each shown for a random dwell
 (default uniform 80-160 ms), ids never repeating within a minute. The `/sync` page, the

@@ -1,4 +1,4 @@
-"""MCAP topic names and message schemas (DESIGN.md, "Contract: MCAP channels")."""
+"""MCAP topic names and message schemas (docs/contract.md, "MCAP channels")."""
 
 from __future__ import annotations
 

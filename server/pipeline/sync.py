@@ -1,7 +1,7 @@
 """Pipeline stage `sync`: the GoPro-to-session clock mapping, written to `derived/sync.json`.
 
-session time (ns) = offset_ns + scale * gopro_video_seconds * 1e9 (DESIGN.md, "Contract:
-server data root and processing outputs"). With sync phases at the start and the end of a
+session time (ns) = offset_ns + scale * gopro_video_seconds * 1e9 (docs/contract.md,
+"Processing outputs"). With sync phases at the start and the end of a
 session the scale (drift) is estimated; with one phase it is 1 and `drift_known` is false.
 See `sync_fit` for how the marker changes constrain the mapping.
 """

@@ -1,4 +1,4 @@
-"""The `/sync` marker page (DESIGN.md, "Contract: sync markers").
+"""The `/sync` marker page (docs/contract.md, "Sync markers").
 
 The page draws one `DICT_4X4_1000` marker (ids 100-999) at a time on a canvas, each for a
 random dwell (default 80-160 ms, `?dwell_min_ms=&dwell_max_ms=`), changing on
