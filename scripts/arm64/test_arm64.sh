@@ -30,14 +30,17 @@ phase "copy the checkout"
 rm -rf "$ROOT/src" && mkdir -p "$ROOT/src"
 git ls-files -co --exclude-standard -z | tar --null -T - -cf - | tar -xf - -C "$ROOT/src"
 cp /etc/resolv.conf "$ROOT/etc/resolv.conf"
+# the host's trust store, for a network whose proxy signs with its own CA
+cp "${SSL_CERT_FILE:-/etc/ssl/certs/ca-certificates.crt}" "$ROOT/etc/ssl/certs/host-ca.crt"
 mountpoint -q "$ROOT/proc" || mount -t proc proc "$ROOT/proc"
 mountpoint -q "$ROOT/dev" || mount --bind /dev "$ROOT/dev"
 trap 'umount "$ROOT/proc" "$ROOT/dev" 2>/dev/null || true' EXIT
 in_root() { $NICE chroot "$ROOT" /usr/bin/env -i PATH=/opt/venv/bin:/usr/bin:/bin HOME=/root \
-  LANG=C.UTF-8 GPIOZERO_PIN_FACTORY=mock "$@"; }
+  LANG=C.UTF-8 GPIOZERO_PIN_FACTORY=mock PIP_CERT=/etc/ssl/certs/host-ca.crt \
+  PIP_DISABLE_PIP_VERSION_CHECK=1 "$@"; }
 
 phase "pip install '.[device]' (arm64, emulated)"
-in_root python3 -m venv /opt/venv
+[ -x "$ROOT/opt/venv/bin/python" ] || in_root python3 -m venv /opt/venv
 in_root /opt/venv/bin/pip install --quiet --upgrade pip
 in_root /opt/venv/bin/pip install -v '/src[device]' >"$ROOT/pip.log" 2>&1 || { tail -30 "$ROOT/pip.log"; exit 1; }
 echo "wheels built from source (none means every dependency had an aarch64 wheel):"

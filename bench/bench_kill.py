@@ -1,0 +1,169 @@
+"""Crash safety: `vitamin-device record` SIGKILLed at random moments with random episode
+presses, then recovered.
+
+Per kill: the session is valid after recovery (manifest closed, every segment a complete
+MCAP file with the manifest's SHA-256 and size, every episode closed with its stop event
+in the MCAP, frame counts equal to what is on disk), and the seconds lost before the kill
+(kill time minus the last frame on disk, the worst stream). Prints the valid count and the
+median and worst loss, next to the limit the design sets: `flush_interval_s` (0.5 s), the
+most a crash may lose, plus one frame period.
+
+    python -m bench kill            (20 kills)
+    python -m bench.bench_kill 5    (5 kills)
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import signal
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from device.recovery import recover_session
+from shared.manifest import read_manifest
+from shared.mcapio import file_sha256, is_complete, read_episode_events, read_session_images
+
+KILLS = 20
+FLUSH_INTERVAL_S = 0.5
+FPS = 30
+CONFIG = """\
+device_id = "kill-bench"
+data_dir = "{data}"
+status_file = "{status}"
+start_session_at_boot = true
+[thresholds]
+flush_interval_s = {flush}
+free_space_floor = 0
+free_space_warn = 0
+[[cameras]]
+name = "sync"
+source = "synthetic"
+pattern = "sync"
+[[cameras]]
+name = "tactile_left"
+source = "synthetic"
+[[cameras]]
+name = "tactile_right"
+source = "synthetic"
+"""
+
+
+def _wait_for_session(status_path: Path, timeout_s: float = 60.0) -> Path:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            status = json.loads(status_path.read_text())
+            if status.get("session_dir") and all(s["frames"] > 0 for s in status["streams"]):
+                return Path(status["session_dir"])
+        except (OSError, ValueError, KeyError):
+            pass
+        time.sleep(0.05)
+    raise TimeoutError(f"no recording session reported in {status_path} after {timeout_s} s")
+
+
+def one_kill(work: Path, rng: random.Random) -> dict:
+    """Record, press at random, SIGKILL at a random moment, recover, check."""
+    data, status, config = work / "data", work / "status.json", work / "device.toml"
+    config.write_text(CONFIG.format(data=data, status=status, flush=FLUSH_INTERVAL_S))
+    env = {**os.environ, "GPIOZERO_PIN_FACTORY": "mock"}
+    cmd = [sys.executable, "-m", "device.cli", "record", "-c", str(config)]
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        session_dir = _wait_for_session(status)
+        offset = read_manifest(session_dir).clock.realtime_minus_monotonic_ns
+        kill_at = time.monotonic() + rng.uniform(0.5, 5.0)
+        presses = 0
+        while (left := kill_at - time.monotonic()) > 0:
+            time.sleep(min(left, rng.uniform(0.05, 1.5)))
+            if time.monotonic() < kill_at and rng.random() < 0.7:
+                proc.send_signal(signal.SIGUSR1)  # a short press: toggle an episode
+                presses += 1
+        kill_ns = time.clock_gettime_ns(time.CLOCK_MONOTONIC) + offset
+        proc.kill()
+        proc.wait(30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(30)
+    recover_session(session_dir)
+    problems = check_session(session_dir)
+    manifest = read_manifest(session_dir)
+    last = [
+        max((f.log_time_ns for f in read_session_images(session_dir, s.topic)), default=0)
+        for s in manifest.streams
+    ]
+    return {
+        "presses": presses,
+        "episodes": len(manifest.episodes),
+        "lost_s": (kill_ns - min(last)) / 1e9,
+        "problems": problems,
+    }
+
+
+def check_session(session_dir: Path) -> list[str]:
+    """What makes a recovered session invalid (empty: valid)."""
+    manifest = read_manifest(session_dir)
+    problems = []
+    if manifest.ended_at is None:
+        problems.append("not closed")
+    for seg in manifest.segments:
+        path = session_dir / seg.file
+        if not is_complete(path):
+            problems.append(f"{seg.file} incomplete")
+        elif (file_sha256(path), path.stat().st_size) != (seg.sha256, seg.bytes):
+            problems.append(f"{seg.file} SHA-256/size differ from the manifest")
+    stops = {
+        e.episode: e.log_time_ns
+        for seg in manifest.segments
+        for e in read_episode_events(session_dir / seg.file)
+        if e.event == "stop"
+    }
+    for ep in manifest.episodes:
+        if ep.stop_ns is None or stops.get(ep.index) != ep.stop_ns:
+            problems.append(f"episode {ep.index}: stop {ep.stop_ns}, MCAP {stops.get(ep.index)}")
+    for stream in manifest.streams:
+        on_disk = sum(1 for _ in read_session_images(session_dir, stream.topic))
+        if on_disk != stream.frames:
+            problems.append(f"{stream.name}: {on_disk} frames on disk, manifest {stream.frames}")
+    return problems
+
+
+def main(kills: int = KILLS, seed: int = 20261215) -> dict:
+    rng = random.Random(seed)
+    results = []
+    with tempfile.TemporaryDirectory(prefix="vitamin-kill-") as tmp:
+        for i in range(kills):
+            work = Path(tmp) / f"kill{i:02d}"
+            work.mkdir()
+            results.append(one_kill(work, rng))
+            r = results[-1]
+            print(
+                f"kill {i + 1:2d}: {r['presses']} presses, {r['episodes']} episodes, "
+                f"lost {r['lost_s']:.3f} s, {'valid' if not r['problems'] else r['problems']}",
+                flush=True,
+            )
+    lost = [r["lost_s"] for r in results]
+    valid = sum(not r["problems"] for r in results)
+    limit = FLUSH_INTERVAL_S + 1 / FPS
+    print(
+        f"valid after recovery: {valid}/{kills}; seconds lost before the kill: median "
+        f"{statistics.median(lost):.3f}, worst {max(lost):.3f} (limit: flush interval "
+        f"{FLUSH_INTERVAL_S} s + one frame = {limit:.3f} s); "
+        f"{sum(r['episodes'] for r in results)} episodes in all"
+    )
+    return {
+        "valid": valid,
+        "kills": kills,
+        "median_s": statistics.median(lost),
+        "worst_s": max(lost),
+    }
+
+
+if __name__ == "__main__":
+    main(int(sys.argv[1]) if len(sys.argv) > 1 else KILLS)
