@@ -173,8 +173,9 @@ def main() -> None:
                     f"accepted or wrong SHA-256 {len(wrong)}; server CPU: main process "
                     f"{100 * (main1 - main0) / wall:.0f} % of one core, job workers "
                     f"{100 * (jobs1 - jobs0) / wall:.0f} %; peak RSS "
-                    f"{sampler.peak_main / 2**20:.0f} MiB main, {sampler.peak_all / 2**20:.0f} MiB with workers; the process "
-                    f"job was running at the start and is {state_after} at the end",
+                    f"{sampler.peak_main / 2**20:.0f} MiB main, "
+                    f"{sampler.peak_all / 2**20:.0f} MiB with workers; the process job, "
+                    f"running at the start, is {state_after} at the end",
                     flush=True,
                 )
                 for line in (errors + wrong)[:5]:
