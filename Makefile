@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: install test demo serve bench lint device-install browser clean
+.PHONY: install test demo serve bench lint device-install browser clean test-arm64
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -35,6 +35,13 @@ serve: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python -m bench
+
+# The recorder on the Pi's architecture: a Debian arm64 root under qemu-user emulation,
+# `pip install '.[device]'` there, a 10 s recording with synthetic cameras and mock GPIO,
+# `vitamin-device cameras/record/status/recover` (root; the arm64 root is kept in
+# $$ARM64_ROOT, default /var/tmp/vitamin-arm64; see docs/hardware.md).
+test-arm64:
+	scripts/arm64/test_arm64.sh
 
 # Sets up a Raspberry Pi (run there as root; never from tests): a venv that sees the
 # system's picamera2 and lgpio, the config (written from the attached cameras if absent),

@@ -346,7 +346,10 @@ class EmbeddedExecutor:
             self._wake.clear()
 
     def _reap(self) -> None:
-        """Jobs whose lease ran out lost their worker: queue them again or give up."""
+        """Jobs whose lease ran out lost their worker: queue them again or give up.
+
+        Each change is guarded by the state and lease it was judged on, so a worker that
+        finishes meanwhile keeps its result."""
         t = now()
         with self.catalog.session() as db:
             expired = db.scalars(
@@ -358,13 +361,25 @@ class EmbeddedExecutor:
                 if future is not None and not future.done():
                     continue  # still ours and alive; its heartbeat is late, not lost
                 if job.attempts < job.max_attempts:
-                    job.state = JobState.QUEUED
-                    job.message = f"worker lost; retry {job.attempts + 1}"
-                    log.info("job %d lost its worker; queued again", job.id)
+                    values = {
+                        "state": JobState.QUEUED,
+                        "message": f"worker lost; retry {job.attempts + 1}",
+                    }
                 else:
-                    job.state, job.finished_at = JobState.FAILED, t
-                    job.error = job.message = f"worker lost {job.attempts} times (crash?)"
-                    log.info("job %d failed: %s", job.id, job.error)
+                    reason = f"worker lost {job.attempts} times (crash?)"
+                    values = {
+                        "state": JobState.FAILED,
+                        "finished_at": t,
+                        "error": reason,
+                        "message": reason,
+                    }
+                still_lost = (
+                    (Job.id == job.id)
+                    & (Job.state == JobState.RUNNING)
+                    & (Job.lease_until == job.lease_until)
+                )
+                if db.execute(update(Job).where(still_lost).values(**values)).rowcount:
+                    log.info("job %d lost its worker: %s", job.id, values["message"])
 
     def _claim_all(self) -> None:
         while self._busy() < self.workers and not self._stop.is_set():

@@ -3,8 +3,9 @@ then the session checks (run by `make test-arm64` inside the arm64 root; runs on
 
 Checks: the manifest parses; every segment is a complete MCAP file whose SHA-256 and size
 are the manifest's; each stream's frames in the MCAP equal the manifest's count, in time
-order, at about the configured rate; both episodes are closed and their marks are in the
-MCAP. Prints one JSON line of figures; exits 1 with the failed check.
+order, spanning the recording, every frame missing from the timestamps counted as a drop;
+both episodes are closed and their marks are in the MCAP; the session ended cleanly.
+Prints one JSON line of figures; exits 1 with the failed check.
 
     python scripts/arm64/record_check.py WORKDIR [--seconds 10]
 """
@@ -91,8 +92,14 @@ def check(session_dir: Path, seconds: float) -> dict:
             failures.append(f"{stream.name}: frames out of time order")
         span_s = (times[-1] - times[0]) / 1e9 if len(times) > 1 else 0.0
         rates[stream.name] = round((len(times) - 1) / span_s, 1) if span_s else 0.0
-        if span_s < 0.8 * seconds or rates[stream.name] < 0.8 * FPS:
-            failures.append(f"{stream.name}: {len(times)} frames over {span_s:.1f} s")
+        if span_s < 0.8 * seconds:
+            failures.append(f"{stream.name}: frames span only {span_s:.1f} s")
+        # A slow machine (qemu) may not keep up: frames are then dropped, as a camera driver
+        # drops them, but every one lost must be counted in the manifest.
+        steps = [round((b - a) * stream.fps / 1e9) for a, b in zip(times, times[1:], strict=False)]
+        holes = sum(step - 1 for step in steps if step > 1)
+        if holes > stream.drops:
+            failures.append(f"{stream.name}: {holes} frames missing, {stream.drops} counted")
     if len(manifest.episodes) != 2 or any(e.stop_ns is None for e in manifest.episodes):
         failures.append(f"episodes not both closed: {manifest.episodes}")
     marks = sum(len(read_episode_events(session_dir / s.file)) for s in manifest.segments)
