@@ -414,6 +414,8 @@ def accept_gopro(
         raise
     with catalog.session() as db:
         f = _file_row(db, session_id, FileKind.GOPRO, name)
+        if f is None or f.state != FileState.CHECKING:  # released by a server start meanwhile
+            raise Conflict(f"the check of {name} was interrupted; send it again")
         f.bytes, f.state, f.accepted_at = dest.stat().st_size, FileState.ACCEPTED, now()
         f.sha256, f.meta_json = sha256, meta.model_dump_json()
         db.flush()  # the write first: it orders this against the ingest job's end
