@@ -118,15 +118,17 @@ def check_session(session_dir: Path) -> list[str]:
             problems.append(f"{seg.file} incomplete")
         elif (file_sha256(path), path.stat().st_size) != (seg.sha256, seg.bytes):
             problems.append(f"{seg.file} SHA-256/size differ from the manifest")
-    stops = {
-        e.episode: e.log_time_ns
+    marks = {
+        (e.episode, e.event): e.log_time_ns
         for seg in manifest.segments
         for e in read_episode_events(session_dir / seg.file)
-        if e.event == "stop"
     }
     for ep in manifest.episodes:
-        if ep.stop_ns is None or stops.get(ep.index) != ep.stop_ns:
-            problems.append(f"episode {ep.index}: stop {ep.stop_ns}, MCAP {stops.get(ep.index)}")
+        for event, t_ns in (("start", ep.start_ns), ("stop", ep.stop_ns)):
+            if t_ns is None or marks.get((ep.index, event)) != t_ns:
+                problems.append(
+                    f"episode {ep.index} {event}: {t_ns}, MCAP {marks.get((ep.index, event))}"
+                )
     for stream in manifest.streams:
         on_disk = sum(1 for _ in read_session_images(session_dir, stream.topic))
         if on_disk != stream.frames:

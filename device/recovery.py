@@ -4,9 +4,10 @@ Each segment cut short is salvaged (every complete chunk, then a valid summary; 
 original kept as `.damaged`), the manifest gets the segments' SHA-256 and sizes, the
 frame counts found on disk, an end time (the last message), and `end_reason:
 "recovered"`. An episode the manifest shows open is closed: at its stop event where the
-MCAP has one (the crash came before the manifest caught up), else at the end time, with a
-stop event written into a closing segment of its own (an MCAP file cannot be appended to)
-so the MCAP and the manifest tell the same story.
+MCAP has one (the crash came before the manifest caught up), else at the end time. Every
+episode mark the MCAP lacks (that stop, or a press the crash took before its flush) is
+written into a closing segment of its own (an MCAP file cannot be appended to), so the
+MCAP and the manifest tell the same story.
 """
 
 from __future__ import annotations
@@ -100,40 +101,47 @@ def recover_session(session_dir: Path) -> RecoveryReport:
 def _close(
     session_dir: Path, manifest: SessionManifest, segments: list[Path], end_ns: int
 ) -> Path | None:
-    """Close what the crash left open; returns the closing segment if one was written."""
-    open_episodes = [e for e in manifest.episodes if e.stop_ns is None]
-    stops = _stop_events(segments) if open_episodes else {}
-    missing = [e.index for e in open_episodes if e.index not in stops]
-    for episode in open_episodes:
-        if episode.index in stops:
-            episode.stop_ns = stops[episode.index]
-        else:
-            episode.stop_ns = max(end_ns, episode.start_ns)
-            episode.stopped_by = "recovery"  # extra field: the stop press was never made
+    """Close what the crash left open; returns the closing segment if one was written.
+
+    The manifest is rewritten at each press and the MCAP mark reaches the disk at the next
+    flush, so a crash can leave the manifest ahead: every mark the MCAP lacks (a start, a
+    stop) goes into the closing segment, so MCAP and manifest tell the same story."""
+    marks = _episode_marks(segments)
+    for episode in manifest.episodes:
+        if episode.stop_ns is None:
+            if (episode.index, "stop") in marks:
+                episode.stop_ns = marks[(episode.index, "stop")]
+            else:
+                episode.stop_ns = max(end_ns, episode.start_ns)
+                episode.stopped_by = "recovery"  # extra field: the stop press was never made
     for gap in manifest.gaps:
         if gap.stop_ns is None:
             gap.stop_ns = max(end_ns, gap.start_ns)
     manifest.ended_at = datetime_from_ns(end_ns)
     manifest.end_reason = "recovered"
+    missing = [
+        (episode.index, event, t_ns)
+        for episode in manifest.episodes
+        for event, t_ns in (("start", episode.start_ns), ("stop", episode.stop_ns))
+        if (episode.index, event) not in marks
+    ]
     if not missing:
         return None
     last = int(segments[-1].stem.rsplit("_", 1)[1]) if segments else -1
     closing = session_dir / segment_name(last + 1)
     writer = SegmentWriter(closing)
-    for index in missing:
-        writer.write_episode_event(index, "stop", end_ns)
+    for index, event, t_ns in missing:
+        writer.write_episode_event(index, event, t_ns)
     writer.close()
-    log.info("%s: stop of episode(s) %s written to %s", manifest.session_id, missing, closing.name)
+    shown = ", ".join(f"{event} of episode {index}" for index, event, _ in missing)
+    log.info("%s: %s written to %s", manifest.session_id, shown, closing.name)
     return closing
 
 
-def _stop_events(segments: list[Path]) -> dict[int, int]:
-    """Episode index -> time of its stop event, over the session's segments."""
+def _episode_marks(segments: list[Path]) -> dict[tuple[int, str], int]:
+    """(episode index, "start" | "stop") -> time of that mark, over the session's segments."""
     return {
-        e.episode: e.log_time_ns
-        for path in segments
-        for e in read_episode_events(path)
-        if e.event == "stop"
+        (e.episode, e.event): e.log_time_ns for path in segments for e in read_episode_events(path)
     }
 
 

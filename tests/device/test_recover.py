@@ -144,6 +144,33 @@ def test_recover_takes_a_stop_the_mcap_has_and_the_manifest_missed(tmp_path):
     assert [e.event for e in _episode_events(session)] == ["start", "stop"]  # no second stop
 
 
+def test_recover_writes_the_marks_a_kill_lost_before_their_flush(tmp_path):
+    """The manifest is written at each press, the MCAP mark at the next flush: a kill in
+    between leaves the manifest ahead. Recovery writes the lost marks (a stop of a closed
+    episode, the start and stop of one just begun) so the MCAP tells the manifest's story."""
+    session, t0 = _open_session(tmp_path)
+    manifest = read_manifest(session)
+    stop0, start1 = t0 + 40 * 33_333_333, t0 + 55 * 33_333_333
+    manifest.episodes = [
+        Episode(index=0, start_ns=t0 + 10 * 33_333_333, stop_ns=stop0),
+        Episode(index=1, start_ns=start1),
+    ]
+    write_manifest(session, manifest)
+    result = runner.invoke(app, ["recover", str(session)])
+    assert result.exit_code == 0, result.stderr
+    manifest = read_manifest(session)
+    end = manifest.episodes[1].stop_ns
+    assert end == t0 + 59 * 33_333_333  # the last frame on disk
+    events = sorted((e.episode, e.event, e.log_time_ns) for e in _episode_events(session))
+    assert events == [
+        (0, "start", t0 + 10 * 33_333_333),
+        (0, "stop", stop0),
+        (1, "start", start1),
+        (1, "stop", end),
+    ]
+    assert all(s.sha256 == file_sha256(session / s.file) for s in manifest.segments)
+
+
 def _episode_events(session: Path) -> list:
     return [e for path in session_segments(session) for e in read_episode_events(path)]
 
