@@ -72,26 +72,23 @@ class Sampler(threading.Thread):
 
 
 def _processing_session(tmp: Path) -> tuple[Path, list[Path]]:
-    spec = SessionSpec(seed=7, duration_s=40.0, episodes=((12.0, 28.0),))
+    spec = SessionSpec(seed=7, duration_s=30.0, phase_s=8.0, episodes=((10.0, 20.0),))
     session = generate_session(tmp / "synthetic", spec)
     raw = session.session_dir / "raw"
     return raw, sorted((raw / "gopro").glob("*.MP4"))
 
 
-def _restart_processing(c: httpx.Client, root: Path, session_id: str) -> None:
-    """Queue the session's processing again, from scratch (its stamps removed, every stage
-    runs), and wait until it runs."""
-    (root / "sessions" / session_id / "derived" / ".stamps.json").unlink(missing_ok=True)
-    deadline = time.monotonic() + 300
-    while _job_state(c, session_id) in ("queued", "running"):  # the automatic one first
+def _processing_running(c: httpx.Client, root: Path, session_id: str) -> None:
+    """Return once a process job of the session runs: the one queued after its ingest, or,
+    when that one has ended, a new one from scratch (its stamps removed: every stage runs)."""
+    deadline = time.monotonic() + 600
+    while (state := _job_state(c, session_id)) != "running":
+        if state in ("done", "failed"):
+            (root / "sessions" / session_id / "derived" / ".stamps.json").unlink(missing_ok=True)
+            c.post(f"/api/v1/sessions/{session_id}/jobs", json={"kind": "process"})
         if time.monotonic() > deadline:
-            raise TimeoutError("the first process job did not end within 300 s")
+            raise TimeoutError(f"no process job of {session_id} ran within 600 s ({state})")
         time.sleep(0.2)
-    c.post(f"/api/v1/sessions/{session_id}/jobs", json={"kind": "process"}).raise_for_status()
-    while _job_state(c, session_id) != "running":
-        if time.monotonic() > deadline:
-            raise TimeoutError("the process job did not start")
-        time.sleep(0.1)
 
 
 def _job_state(c: httpx.Client, session_id: str) -> str | None:
@@ -155,7 +152,7 @@ def main() -> None:
             c = httpx.Client(base_url=srv.url, headers={"Authorization": f"Bearer {user}"})
             for n in ROUNDS:
                 pis = pis_of[n]
-                _restart_processing(c, root, imported.session_id)
+                _processing_running(c, root, imported.session_id)
                 mb = sum(p.stat().st_size for pi in pis.values() for p in pi.rglob("*.mcap")) / 1e6
                 (main0, jobs0), t0 = sampler.cpu_s(), time.perf_counter()
                 sampler.peak_main = sampler.peak_all = 0
