@@ -23,7 +23,12 @@ if [ ! -x "$ROOT/usr/bin/python3" ]; then
   phase "debootstrap bookworm arm64 into $ROOT"
   $NICE debootstrap --arch=arm64 --variant=minbase \
     --include=python3,python3-venv,python3-pip,python3-dev,ca-certificates \
-    bookworm "$ROOT" "$MIRROR" >"$LOG" 2>&1 || { tail -20 "$LOG"; exit 1; }
+    bookworm "$ROOT" "$MIRROR" >"$LOG" 2>&1 || {
+      tail -20 "$LOG"
+      for m in proc sys; do mountpoint -q "$ROOT/$m" && umount "$ROOT/$m"; done  # left by debootstrap
+      echo "debootstrap failed: see $ROOT/debootstrap/debootstrap.log; remove $ROOT to start over"
+      exit 1
+    }
 fi
 
 phase "copy the checkout"
