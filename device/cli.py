@@ -13,7 +13,7 @@ from rich.console import Console
 from rich.progress import Progress, SpinnerColumn, TextColumn
 
 from device.config import ConfigError, DeviceConfig, load_config
-from shared.manifest import MANIFEST_NAME, manifest_json_schema
+from shared.manifest import MANIFEST_NAME, manifest_json_schema, write_atomic
 from shared.mcapio import SegmentError, repair_segment
 
 app = typer.Typer(
@@ -51,9 +51,9 @@ def _config(path: Path | None) -> DeviceConfig:
 @app.command()
 def record(config: Path | None = CONFIG_OPTION) -> None:
     """Run the recorder daemon (systemd Type=notify)."""
-    from device.daemon import run_daemon
+    from device.daemon import run_recorder_daemon
 
-    raise typer.Exit(run_daemon(_config(config)))
+    raise typer.Exit(run_recorder_daemon(_config(config)))
 
 
 @app.command()
@@ -92,7 +92,7 @@ def upload(
     """Upload finished segments and manifests to the server (daemon, systemd Type=notify)."""
     import logging
 
-    from device.uploader import run_daemon, upload_pending
+    from device.uploader import run_upload_daemon, upload_pending
 
     cfg = _config(config)
     if cfg.server.url is None or cfg.server.token is None:
@@ -105,7 +105,7 @@ def upload(
     }
     if not once:
         logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-        run_daemon(cfg.data_dir, url, token, **options)
+        run_upload_daemon(cfg.data_dir, url, token, **options)
         return
     with Progress(SpinnerColumn(), TextColumn("uploading"), console=err, transient=True):
         report = upload_pending(cfg.data_dir, url, token, **options)
@@ -183,7 +183,7 @@ def cameras(
         if write_config.exists() and not force:
             _fail(f"{write_config} exists (use --force to overwrite)")
         write_config.parent.mkdir(parents=True, exist_ok=True)
-        write_config.write_text(config_skeleton(found))
+        write_atomic(write_config, config_skeleton(found).encode())
         err.print(f"wrote {write_config} ({len(found)} camera(s))")
 
 

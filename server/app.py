@@ -15,7 +15,9 @@ from server.catalog import Catalog
 from server.config import ServerSettings
 from server.context import ServerContext
 from server.errors import ServiceError
+from server.job_kinds import JOB_KINDS
 from server.jobs import EmbeddedExecutor, Executor
+from server.sessions import release_unfinished_checks
 from server.storage import DataRoot
 from server.web import exports_page, pages, sync_page
 
@@ -30,13 +32,14 @@ def create_app(settings: ServerSettings | None = None, executor: Executor | None
     catalog = Catalog(settings.resolved_database_url())
     version = catalog.migrate()
     executor = executor or EmbeddedExecutor(
-        catalog, root, workers=settings.job_workers, lease_s=settings.job_lease_s
+        catalog, root, JOB_KINDS, workers=settings.job_workers, lease_s=settings.job_lease_s
     )
     ctx = ServerContext(settings=settings, root=root, catalog=catalog, executor=executor)
 
     @asynccontextmanager
     async def lifespan(_app: FastAPI):
         uploads_api.expire_stale_uploads(ctx, settings.upload_expiry_days * 86400)
+        release_unfinished_checks(catalog)
         executor.start()
         log.info("serving data root %s (catalog version %d)", root.root, version)
         yield
@@ -71,7 +74,7 @@ def create_app(settings: ServerSettings | None = None, executor: Executor | None
 
 
 async def _service_error(request: Request, exc: ServiceError) -> JSONResponse:
-    headers = {}
+    headers = dict(exc.headers)
     if request.url.path.startswith(uploads_api.router.prefix):
         headers.update(uploads_api.TUS_HEADERS)
     return JSONResponse({"detail": exc.message}, status_code=exc.status, headers=headers)

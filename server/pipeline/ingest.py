@@ -5,7 +5,6 @@ frame rate over time and a thumbnail per stream, written to `derived/index.json`
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable
 from pathlib import Path
 
 import cv2
@@ -14,7 +13,8 @@ import simplejpeg
 from pydantic import BaseModel, Field
 
 from server.pipeline.derived import INDEX_JSON, THUMBS_DIR
-from shared.manifest import SessionManifest, read_manifest
+from server.pipeline.stage import Progress
+from shared.manifest import SessionManifest, read_manifest, write_atomic
 from shared.mcapio import ScanResult, iter_records, read_episode_events, read_images
 
 log = logging.getLogger(__name__)
@@ -65,7 +65,7 @@ class _StreamScan:
 
 
 def index_session(
-    raw_dir: Path, derived_dir: Path, progress: Callable[[float, str], None] | None = None
+    raw_dir: Path, derived_dir: Path, progress: Progress | None = None
 ) -> SessionIndex:
     """Read every segment of `raw_dir`, write thumbnails and `index.json` into `derived_dir`."""
     manifest = read_manifest(raw_dir)
@@ -90,7 +90,7 @@ def index_session(
         last_ns=max((s.last_ns for s in streams if s.last_ns), default=None),
         problems=problems + _episode_problems(manifest),
     )
-    (derived_dir / INDEX_JSON).write_text(index.model_dump_json(indent=2))
+    write_atomic(derived_dir / INDEX_JSON, index.model_dump_json(indent=2).encode())
     return index
 
 
@@ -170,7 +170,7 @@ def _write_thumbnail(jpeg: bytes, out: Path) -> str | None:
     h, w = img.shape[:2]
     small = cv2.resize(img, (THUMB_WIDTH, max(1, round(h * THUMB_WIDTH / w))))
     rgb = np.ascontiguousarray(small[:, :, ::-1])
-    out.write_bytes(simplejpeg.encode_jpeg(rgb, quality=80, colorspace="RGB"))
+    write_atomic(out, simplejpeg.encode_jpeg(rgb, quality=80, colorspace="RGB"))
     return out.name
 
 

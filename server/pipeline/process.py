@@ -12,7 +12,7 @@ stage that is skipped or refused loses its outputs, and so does every stage that
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Collection, Sequence
+from collections.abc import Collection, Sequence
 from pathlib import Path
 from typing import Literal
 
@@ -35,10 +35,9 @@ from server.pipeline.filter import FilterResult
 from server.pipeline.gripper import GripperSummary
 from server.pipeline.imu import ImuSummary
 from server.pipeline.registry import STAGES
-from server.pipeline.stage import Stage, StageContext, StageRefused, StageSkipped
+from server.pipeline.stage import Progress, Stage, StageContext, StageRefused, StageSkipped
 from server.pipeline.sync import PLAUSIBLE_DRIFT_PPM, SyncFit, SyncResult
 
-Progress = Callable[[float, str], None]
 Status = Literal["ran", "unchanged", "skipped", "refused", "blocked"]
 NOT_RUN = ("skipped", "refused", "blocked")
 

@@ -61,7 +61,7 @@ def still_up(srv):
         assert c.get("/healthz").status_code == 200
 
 
-def test_missing_or_wrong_token(srv, session):
+def test_missing_or_wrong_token(srv, session, tus):
     sid = session[1].session_id
     for token in (None, "vtm_0000000000000000_wrongwrongwrongwrongwrong", "garbage"):
         with srv.client(token) as c:
@@ -75,6 +75,12 @@ def test_missing_or_wrong_token(srv, session):
                 r = c.request(method, path, content=b"{}")
                 assert r.status_code == 401, (method, path, r.text)
                 assert "token" in _detail(r)
+                assert r.headers["WWW-Authenticate"].startswith("Bearer")
+            # tus clients read Tus-Resumable on every answer of the upload routes
+            r = tus.create(c, sid, "segment_0001.mcap", 10)
+            assert r.status_code == 401 and r.headers["Tus-Resumable"] == "1.0.0"
+            r = c.head("/api/v1/uploads/0123abcd", headers=tus.TUS)
+            assert r.status_code == 401 and r.headers["Tus-Resumable"] == "1.0.0"
 
 
 def test_device_cannot_touch_another_devices_session(srv, session, tus):
@@ -93,7 +99,7 @@ def test_device_cannot_touch_another_devices_session(srv, session, tus):
     with srv.client(srv.other_token) as c:
         assert c.head(location, headers=tus.TUS).status_code == 403
         r = tus.patch(c, location, 0, (session_dir / "segment_0001.mcap").read_bytes())
-        assert r.status_code == 403
+        assert r.status_code == 403 and r.headers["Tus-Resumable"] == "1.0.0"
     with srv.client(srv.device_token) as c:
         assert c.head(location, headers=tus.TUS).headers["Upload-Offset"] == "0"
 
@@ -295,3 +301,26 @@ def test_a_full_data_disk_refuses_uploads_with_507_and_the_device_keeps_its_data
             assert c.get("/healthz").status_code == 200
     finally:
         full.proc.stop()
+
+
+def test_racing_first_manifests_are_one_session(srv, tmp_path):
+    """Four clients send a new session's first manifest at once: no 5xx, one session."""
+    import threading
+    from concurrent.futures import ThreadPoolExecutor
+
+    session_dir = make_session(tmp_path, segments=1, frames=3, seed=23)
+    sid, body = session_dir.name, _body(session_dir)
+    barrier = threading.Barrier(4)
+
+    def put(_: int) -> int:
+        with srv.client(srv.device_token) as c:
+            barrier.wait()
+            return c.put(f"/api/v1/sessions/{sid}/manifest", content=body, headers=JSON)
+
+    with ThreadPoolExecutor(4) as pool:
+        answers = list(pool.map(put, range(4)))
+    assert all(r.status_code in (200, 409) for r in answers), [r.text for r in answers]
+    assert any(r.status_code == 200 for r in answers)
+    with srv.client(srv.user_token) as c:
+        assert [s["session_id"] for s in c.get("/api/v1/sessions").json()].count(sid) == 1
+        assert read_manifest(srv.data_root / "sessions" / sid / "raw") == read_manifest(session_dir)
