@@ -1,0 +1,74 @@
+"""What the SLAM stage is configured with, and where it finds its vocabulary.
+
+Defaults are UMI's (960x720, its masks, the table tag id 13 of 0.16 m). A session may
+override them with `raw/slam/slam.yaml` (or the data root's `config/slam/slam.yaml`): any
+field of `SlamConfig`, e.g. `settings: {n_features: 1250}` or `frame_step: 2`.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import yaml
+from pydantic import BaseModel, Field, ValidationError
+
+from server.pipeline.slam.settings import SlamSettings
+
+VOCAB_ENV = "VITAMIN_ORB_VOCAB"
+VOCAB_NAME = "ORBvoc.txt"
+CONFIG_NAME = "slam.yaml"
+
+
+class SlamConfigError(ValueError):
+    """`slam.yaml` is not a valid SLAM config."""
+
+
+class SlamConfig(BaseModel):
+    settings: SlamSettings = SlamSettings()
+    frame_step: int = Field(1, ge=1, description="track every n-th frame (1: all)")
+    sync_margin_s: float = Field(0.3, description="also skip this long around sync phases")
+    mask_mirror: bool = True
+    mask_gripper: bool = True
+    mask_finger: bool = True
+    max_field_deg: float | None = Field(85.0, description="paint beyond this off-axis angle")
+    table_tag_id: int = 13
+    table_tag_m: float = Field(0.16, description="used when aruco_config has no size for it")
+    tag_every: int = Field(4, ge=1, description="look for the table tag in every n-th frame")
+    inertial: bool = Field(True, description="use the GoPro IMU when it is sane")
+    imu_max_gap_s: float = 0.05
+    imu_rate_hz: tuple[float, float] = (100.0, 2000.0)
+    cam_to_tcp_m: tuple[float, float, float] = Field(
+        (0.0, 0.086, 0.21965),
+        description="TCP in camera axes: UMI's cam_to_center_height 0.086 m, tip offset "
+        "0.01465 m (GoPro mount) + 0.205 m (TCP offset)",
+    )
+    timeout_s: float = 3600.0
+
+
+def load_config(session_dir: Path) -> tuple[SlamConfig, Path | None]:
+    """The session's SLAM config (raw/slam/, then <data root>/config/slam/), or defaults."""
+    for d in (session_dir / "raw" / "slam", session_dir.parent.parent / "config" / "slam"):
+        path = d / CONFIG_NAME
+        if path.exists():
+            try:
+                return SlamConfig.model_validate(yaml.safe_load(path.read_text()) or {}), path
+            except (yaml.YAMLError, ValidationError) as exc:
+                raise SlamConfigError(f"{path}: {exc}") from exc
+    return SlamConfig(), None
+
+
+def find_vocabulary(data_root: Path) -> Path | None:
+    """`$VITAMIN_ORB_VOCAB`, else `<data root>/config/slam/ORBvoc.txt`, if the file exists."""
+    env = os.environ.get(VOCAB_ENV)
+    candidates = [Path(env)] if env else []
+    candidates.append(data_root / "config" / "slam" / VOCAB_NAME)
+    return next((p for p in candidates if p.is_file()), None)
+
+
+def missing_vocabulary_reason(data_root: Path) -> str:
+    return (
+        f"no ORB vocabulary: set {VOCAB_ENV} to an ORBvoc.txt or put one at "
+        f"{data_root / 'config' / 'slam' / VOCAB_NAME} (ORB-SLAM3 publishes ORBvoc.txt in "
+        "its repository's Vocabulary/ folder; `vitamin-server slam build-vocab` trains one)"
+    )

@@ -1,0 +1,79 @@
+"""Start the ORB-SLAM3 child (`child.py`) and turn its crash into a `StageRefused`."""
+
+from __future__ import annotations
+
+import collections
+import re
+import signal
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+from server.pipeline.slam.child import ChildJob
+from server.pipeline.stage import Progress, StageRefused
+
+TAIL_LINES = 12
+MAPS_LINE = re.compile(r"There are (\d+) maps in the atlas")
+
+
+def _describe(rc: int) -> str:
+    if rc < 0:
+        try:
+            return f"killed by {signal.Signals(-rc).name}"
+        except ValueError:
+            return f"killed by signal {-rc}"
+    return f"exited with code {rc} ({rc - 256 if rc > 127 else rc})"
+
+
+def run_child(job: ChildJob, work: Path, progress: Progress, timeout_s: float) -> int:
+    """Run one ORB-SLAM3 pass in `work`; returns the number of maps in the atlas.
+
+    Raises StageRefused with the exit code or signal and the tail of its output when the
+    child dies or times out.
+    """
+    work.mkdir(parents=True, exist_ok=True)
+    (work / "job.json").write_text(job.model_dump_json())
+    stderr_path = work / "stderr.txt"
+    tail: collections.deque[str] = collections.deque(maxlen=TAIL_LINES)
+    maps = [1]
+    with open(stderr_path, "wb") as err:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "server.pipeline.slam.child", "job.json"],
+            cwd=work,
+            stdout=subprocess.PIPE,
+            stderr=err,
+            text=True,
+            errors="replace",
+        )
+        timed_out = threading.Event()
+
+        def kill() -> None:
+            timed_out.set()
+            proc.kill()
+
+        timer = threading.Timer(timeout_s, kill)
+        timer.start()
+        try:
+            for line in proc.stdout:
+                line = line.rstrip()
+                if line.startswith("PROGRESS "):
+                    done, total = (int(x) for x in line.split()[1:3])
+                    progress(done / max(1, total), f"slam: {done} of {total} frames")
+                    continue
+                if m := MAPS_LINE.search(line):
+                    maps[0] = int(m.group(1))
+                if line.strip():
+                    tail.append(line)
+            rc = proc.wait()
+        finally:
+            timer.cancel()
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    if rc != 0:
+        lines = stderr_path.read_text(errors="replace").splitlines()
+        last = [x for x in lines if x.strip()][-TAIL_LINES:] or list(tail)[-TAIL_LINES:]
+        why = f"timed out after {timeout_s:.0f} s" if timed_out.is_set() else _describe(rc)
+        raise StageRefused(f"ORB-SLAM3 {why}: " + " | ".join(last)[-1500:])
+    return maps[0]

@@ -1,0 +1,366 @@
+"""Pipeline stage `slam`: the GoPro camera's trajectory with ORB-SLAM3 (docs/slam.md).
+
+A user's own `raw/slam/camera_trajectory.csv` (UMI) or TUM file is used as it is. Else the
+stage maps the whole video once (the sync phases left out, UMI's gripper/mirror masks
+painted flat), in a child process, monocular-inertial when the GoPro IMU is sane, and
+keeps ORB-SLAM3's trajectory saved after its final optimisation for the frames it
+tracked in the map that holds the most keyframes (one frame for every episode). The table
+tag then gives the world frame and, without IMU, the scale. Outputs in `derived/slam/`.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import shutil
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from pydantic import TypeAdapter
+
+from server.pipeline.derived import (
+    EPISODES_JSON,
+    IMU_NPZ,
+    SLAM_ATLAS,
+    SLAM_DIR,
+    SLAM_JSON,
+    SLAM_TRAJECTORY_CSV,
+    SLAM_TRAJECTORY_TUM,
+    SYNC_JSON,
+)
+from server.pipeline.episodes import EpisodeRecord
+from server.pipeline.gripper import GripperError, find_config
+from server.pipeline.slam.child import (
+    ATLAS_NAME,
+    RESULT,
+    SAVED_KEYFRAMES,
+    SAVED_TRAJECTORY,
+    ChildJob,
+)
+from server.pipeline.slam.config import (
+    SlamConfig,
+    SlamConfigError,
+    find_vocabulary,
+    load_config,
+    missing_vocabulary_reason,
+)
+from server.pipeline.slam.imu import imu_problem, imu_rate, load_imu
+from server.pipeline.slam.runner import run_child
+from server.pipeline.slam.settings import camera_to_body, write_settings
+from server.pipeline.slam.summary import EpisodeSlam, ScaleSource, SlamSummary
+from server.pipeline.slam.tag import fit_tag_frame
+from server.pipeline.slam.trajectory import (
+    STATE_OK,
+    Trajectory,
+    TrajectoryError,
+    from_tum,
+    read_tum,
+    read_umi_csv,
+    write_trajectory,
+)
+from server.pipeline.slam.vocab import VocabularyError, check_vocabulary
+from server.pipeline.stage import StageContext, StageRefused, StageSkipped
+from server.pipeline.sync import SyncResult
+from server.pipeline.video import VideoError, frame_times, probe_chapters, session_gopro_files
+from shared.manifest import write_atomic
+
+USER_CSV = "camera_trajectory.csv"
+USER_TUM = ("camera_trajectory.tum", "camera_trajectory.txt")
+USER_SETTINGS = "orbslam3.yaml"  # a user's own ORB-SLAM3 settings, used instead of ours
+TRACKED_STATES = (STATE_OK, 5)  # OK, OK_KLT
+NOT_FED = -1  # state of frames SLAM never saw (sync phases, frame_step)
+
+
+def slam_inputs(ctx: StageContext) -> list[Path]:
+    raw = ctx.raw
+    paths = list(session_gopro_files(raw)) if (raw / "gopro").is_dir() else []
+    slam_raw = raw / "slam"
+    if slam_raw.is_dir():
+        paths += sorted(p for p in slam_raw.iterdir() if p.is_file())
+    cfg_dir = ctx.data_root / "config" / "slam"
+    if cfg_dir.is_dir():
+        paths += sorted(p for p in cfg_dir.iterdir() if p.is_file())
+    vocab = find_vocabulary(ctx.data_root)
+    if vocab is not None and vocab not in paths:
+        paths.append(vocab)
+    try:
+        config = find_config(ctx.session_dir)
+    except GripperError:
+        config = None
+    if config is not None:
+        paths += config.files()
+    return paths
+
+
+def run_slam(ctx: StageContext) -> str:
+    t0 = time.monotonic()
+    out = ctx.derived / SLAM_DIR
+    try:
+        chapters = probe_chapters(session_gopro_files(ctx.raw))
+    except VideoError as exc:
+        raise StageRefused(str(exc)) from exc
+    times = frame_times(chapters)
+    episodes = _episodes(ctx.derived)
+    user = _user_trajectory(ctx.raw / "slam", times)
+    if user is not None:
+        traj, name = user
+        summary = _summarise(traj, episodes, "user", None, None, "user", "user", t0, [])
+        summary.notes.append(f"user trajectory raw/slam/{name}, used as it is")
+        _write(out, traj, summary, user_csv=ctx.raw / "slam" / USER_CSV)
+        return f"user trajectory {name}: {summary.tracked} of {summary.frames} frames"
+    summary, traj = _run_orbslam3(ctx, chapters, times, episodes, t0)
+    _write(out, traj, summary)
+    return (
+        f"{summary.mode}, {summary.tracked} of {summary.fed_frames} frames tracked, "
+        f"scale from {summary.scale_source}, {summary.maps} map(s)"
+    )
+
+
+def _episodes(derived: Path) -> list[EpisodeRecord]:
+    path = derived / EPISODES_JSON
+    if not path.exists():
+        return []
+    return TypeAdapter(list[EpisodeRecord]).validate_json(path.read_bytes())
+
+
+def _user_trajectory(slam_raw: Path, times: np.ndarray) -> tuple[Trajectory, str] | None:
+    try:
+        if (slam_raw / USER_CSV).exists():
+            return read_umi_csv(slam_raw / USER_CSV), USER_CSV
+        for name in USER_TUM:
+            if (slam_raw / name).exists():
+                return from_tum(read_tum(slam_raw / name), times), name
+    except TrajectoryError as exc:
+        raise StageRefused(f"raw/slam: {exc}") from exc
+    return None
+
+
+def _require_orbslam3() -> None:
+    if importlib.util.find_spec("pyorbslam3") is None:
+        raise StageSkipped(
+            "pyorbslam3 is not installed (the `slam` extra: wheels for CPython 3.11 on "
+            f"x86_64 only; this is {sys.version_info.major}.{sys.version_info.minor} on "
+            f"{__import__('platform').machine()})"
+        )
+
+
+def _frames_to_track(times: np.ndarray, sync: SyncResult | None, cfg: SlamConfig) -> np.ndarray:
+    keep = np.ones(len(times), bool)
+    for w in sync.windows if sync else []:
+        keep &= ~((times >= w.gopro_start_s - cfg.sync_margin_s) & (
+            times <= w.gopro_stop_s + cfg.sync_margin_s))  # fmt: skip
+    idx = np.flatnonzero(keep)
+    return idx[:: cfg.frame_step]
+
+
+def _inertial(ctx: StageContext, cfg: SlamConfig, span, notes: list[str]) -> np.ndarray | None:
+    path = ctx.derived / IMU_NPZ
+    if not cfg.inertial:
+        notes.append("inertial SLAM turned off in slam.yaml: monocular")
+        return None
+    if not path.exists():
+        notes.append("no GoPro IMU (imu stage): monocular")
+        return None
+    try:
+        rows = load_imu(path)
+    except (OSError, KeyError, ValueError) as exc:
+        notes.append(f"IMU file unreadable ({exc}): monocular")
+        return None
+    problem = imu_problem(rows, span, cfg.imu_rate_hz, cfg.imu_max_gap_s)
+    if problem:
+        notes.append(f"IMU not usable ({problem}): fell back to monocular")
+        return None
+    return rows
+
+
+def _run_orbslam3(ctx, chapters, times, episodes, t0):
+    _require_orbslam3()
+    try:
+        gripper = find_config(ctx.session_dir)
+    except GripperError as exc:
+        raise StageSkipped(str(exc)) from exc
+    if gripper is None:
+        raise StageSkipped(
+            "no gripper config (aruco_config.yaml + gopro_intrinsics.json in raw/gripper/ or "
+            "<data root>/config/gripper/): SLAM needs the camera's intrinsics"
+        )
+    vocab = find_vocabulary(ctx.data_root)
+    if vocab is None:
+        raise StageSkipped(missing_vocabulary_reason(ctx.data_root))
+    try:
+        check_vocabulary(vocab)
+        cfg, _ = load_config(ctx.session_dir)
+    except (VocabularyError, SlamConfigError) as exc:
+        raise StageRefused(str(exc)) from exc
+    sync = None
+    if (ctx.derived / SYNC_JSON).exists():
+        sync = SyncResult.model_validate_json((ctx.derived / SYNC_JSON).read_bytes())
+    fed = _frames_to_track(times, sync, cfg)
+    if len(fed) < 10:
+        raise StageRefused(f"only {len(fed)} frames outside the sync phases to track")
+    notes: list[str] = []
+    imu = _inertial(ctx, cfg, (times[fed[0]], times[fed[-1]]), notes)
+    work = ctx.derived / SLAM_DIR / ".work"
+    shutil.rmtree(work, ignore_errors=True)
+    work.mkdir(parents=True)
+    settings = _settings_file(ctx, cfg, gripper.intrinsics, imu, work)
+    job = ChildJob(
+        vocabulary=str(vocab.resolve()),
+        settings=str(settings.resolve()),
+        inertial=imu is not None,
+        videos=[str(c.path.resolve()) for c in chapters],
+        frames=fed.tolist(),
+        size=(cfg.settings.width, cfg.settings.height),
+        intrinsics=gripper.intrinsics,
+        mask={
+            "mirror": cfg.mask_mirror,
+            "gripper": cfg.mask_gripper,
+            "finger": cfg.mask_finger,
+            "max_field_deg": cfg.max_field_deg,
+        },
+        imu_npz=str((ctx.derived / IMU_NPZ).resolve()) if imu is not None else None,
+        tag_id=cfg.table_tag_id,
+        tag_m=gripper.size_of(cfg.table_tag_id) or cfg.table_tag_m,
+        tag_dictionary=gripper.dictionary,
+        tag_every=cfg.tag_every,
+    )
+    t_track = time.monotonic()
+    maps = run_child(job, work, ctx.progress, cfg.timeout_s)
+    tracking_s = time.monotonic() - t_track
+    traj, result = _assemble(work, times, imu is not None, cfg)
+    traj, scale_source, world, tag = _world_frame(traj, result, imu is not None, notes)
+    summary = _summarise(
+        traj, episodes, "orbslam3", "mono-inertial" if imu is not None else "mono", str(vocab),
+        scale_source, world, t0, notes,
+    )  # fmt: skip
+    summary.resolution = (cfg.settings.width, cfg.settings.height)
+    summary.fed_frames = len(fed)
+    summary.maps = maps
+    summary.map_resets = _map_resets(result["state"])
+    summary.tracking_fps = len(fed) / tracking_s if tracking_s > 0 else None
+    summary.tag_sightings, summary.tag_rms_m, summary.tag_scale = tag
+    if (work / f"{ATLAS_NAME}.osa").exists():
+        (work / f"{ATLAS_NAME}.osa").replace(ctx.derived / SLAM_ATLAS)
+    shutil.rmtree(work, ignore_errors=True)
+    return summary, traj
+
+
+def _settings_file(ctx, cfg: SlamConfig, intrinsics: dict, imu, work: Path) -> Path:
+    user = ctx.raw / "slam" / USER_SETTINGS
+    if user.exists():
+        text = user.read_text(errors="replace")
+        if not text.startswith("%YAML:1.0"):
+            raise StageRefused(f"raw/slam/{USER_SETTINGS}: must start with %YAML:1.0")
+        return user
+    return write_settings(
+        work / "settings.yaml",
+        intrinsics,
+        cfg.settings,
+        imu_rate_hz=imu_rate(imu) if imu is not None else None,
+        save_atlas=ATLAS_NAME,
+    )
+
+
+def _assemble(work: Path, times: np.ndarray, inertial: bool, cfg: SlamConfig):
+    """Per-frame trajectory over the whole video: the saved (optimised) poses of the frames
+    tracked online in the biggest map; everything else lost."""
+    with np.load(work / RESULT) as d:
+        result = {k: d[k] for k in d.files}
+    n = len(times)
+    state = np.full(n, NOT_FED, np.int64)
+    state[result["frame_idx"]] = result["state"]
+    T = np.full((n, 4, 4), np.nan)
+    saved = read_tum(work / SAVED_TRAJECTORY) if (work / SAVED_TRAJECTORY).exists() else None
+    keyframe = np.zeros(n, bool)
+    fed_t = result["t_s"]
+    if saved is not None and len(saved):
+        rows = saved.copy()
+        rows[:, 0] *= 1e-9  # ORB-SLAM3's EuRoC files hold nanoseconds
+        on = from_tum(rows, times)
+        T = on.T_wc
+        if inertial:  # EuRoC poses of an inertial run are the IMU body's: T_wc = T_wb T_bc
+            T = np.einsum("nij,jk->nik", T, camera_to_body(cfg.settings))
+    if (work / SAVED_KEYFRAMES).exists():
+        kf = read_tum(work / SAVED_KEYFRAMES)
+        if len(kf):
+            keyframe[~from_tum(np.column_stack([kf[:, 0] * 1e-9, kf[:, 1:]]), times).lost] = True
+    tracked = np.isin(state, TRACKED_STATES) & np.isfinite(T).all(axis=(1, 2))
+    T[~tracked] = np.nan
+    del fed_t
+    traj = Trajectory(np.arange(n), times.copy(), state, ~tracked, keyframe & tracked, T)
+    return traj, result
+
+
+def _world_frame(traj: Trajectory, result: dict, inertial: bool, notes: list[str]):
+    """Move the trajectory into the table tag's frame when the tag was seen enough."""
+    idx = result["tag_frame_idx"]
+    seen = idx[traj.tracked[idx]] if len(idx) else idx
+    default_scale: ScaleSource = "imu" if inertial else "none"
+    if len(seen) == 0:
+        notes.append("table tag not seen in a tracked frame: SLAM's own frame")
+        return traj, default_scale, "slam", (len(idx), None, None)
+    T_cam_tag = result["T_cam_tag"][np.isin(idx, seen)]
+    tag_pos = np.linalg.inv(T_cam_tag)[:, :3, 3]  # camera positions in the tag frame
+    slam_pos = traj.T_wc[seen, :3, 3]
+    fit = fit_tag_frame(slam_pos, tag_pos, with_scale=not inertial)
+    if fit is None:
+        notes.append(f"table tag seen in {len(seen)} tracked frames: too few or too close")
+        return traj, default_scale, "slam", (len(idx), None, None)
+    S = np.eye(4)
+    S[:3, :3], S[:3, 3] = fit.R, fit.t
+    moved = traj.transformed(S, fit.scale)
+    return moved, default_scale if inertial else "tag", "table_tag", (
+        fit.used, fit.rms_m, fit.scale if not inertial else None)  # fmt: skip
+
+
+def _map_resets(states: np.ndarray) -> int:
+    """Times tracking went back to 'not initialised' after having tracked."""
+    tracked = np.isin(states, TRACKED_STATES)
+    seen = np.maximum.accumulate(tracked)
+    restart = (states <= 1) & np.roll(states > 1, 1)
+    restart[0] = False
+    return int((restart & seen).sum())
+
+
+def _summarise(traj, episodes, source, mode, vocab, scale_source, world, t0, notes):
+    per_episode = []
+    for e in episodes:
+        if e.gopro_first_frame is None:
+            continue
+        sl = slice(e.gopro_first_frame, e.gopro_last_frame + 1)
+        tracked = int(traj.tracked[sl].sum())
+        frames = e.gopro_last_frame - e.gopro_first_frame + 1
+        per_episode.append(
+            EpisodeSlam(
+                index=e.index,
+                frames=frames,
+                tracked=tracked,
+                lost=frames - tracked,
+                scale_source=scale_source if tracked else "none",
+            )
+        )
+    return SlamSummary(
+        source=source,
+        mode=mode,
+        vocabulary=vocab,
+        scale_source=scale_source,
+        world_frame=world,
+        frames=len(traj),
+        fed_frames=len(traj),
+        tracked=int(traj.tracked.sum()),
+        lost=int(traj.lost.sum()),
+        seconds=time.monotonic() - t0,
+        episodes=per_episode,
+        notes=notes,
+    )
+
+
+def _write(out: Path, traj: Trajectory, summary: SlamSummary, user_csv: Path | None = None):
+    out.mkdir(parents=True, exist_ok=True)
+    derived = out.parent
+    write_trajectory(traj, derived / SLAM_TRAJECTORY_CSV, derived / SLAM_TRAJECTORY_TUM)
+    if user_csv is not None and user_csv.exists():  # the user's file, byte for byte
+        write_atomic(derived / SLAM_TRAJECTORY_CSV, user_csv.read_bytes())
+    write_atomic(derived / SLAM_JSON, json.dumps(summary.model_dump(), indent=2).encode())

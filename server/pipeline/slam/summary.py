@@ -1,0 +1,40 @@
+"""`derived/slam/slam.json`: what the SLAM stage did (the filter reads it)."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, Field
+
+ScaleSource = Literal["imu", "tag", "user", "none"]
+
+
+class EpisodeSlam(BaseModel):
+    index: int
+    frames: int
+    tracked: int
+    lost: int
+    scale_source: ScaleSource
+
+
+class SlamSummary(BaseModel):
+    format: str = "vitamin.slam/1"
+    source: Literal["orbslam3", "user"]
+    mode: Literal["mono", "mono-inertial"] | None = Field(description="None for a user's file")
+    vocabulary: str | None
+    scale_source: ScaleSource
+    world_frame: Literal["table_tag", "slam", "user"]
+    resolution: tuple[int, int] | None = None
+    frames: int = Field(description="GoPro frames in the video")
+    fed_frames: int = Field(0, description="frames handed to SLAM (sync phases left out)")
+    tracked: int
+    lost: int
+    map_resets: int = 0
+    maps: int = 0
+    tag_sightings: int = 0
+    tag_rms_m: float | None = None
+    tag_scale: float | None = Field(None, description="metres per SLAM unit from the tag")
+    seconds: float = 0.0
+    tracking_fps: float | None = None
+    episodes: list[EpisodeSlam] = Field(default_factory=list)
+    notes: list[str] = Field(default_factory=list)

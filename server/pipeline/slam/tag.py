@@ -1,0 +1,86 @@
+"""The table tag: world frame and monocular scale (UMI's SLAM-tag calibration).
+
+The tag (id 13, 0.16 m in UMI's aruco_config) lies on the table. Each sighting gives the
+camera's pose in the tag's frame in metres; the SLAM trajectory gives the same cameras in
+SLAM's frame. A similarity (monocular: scale unknown) or rigid (inertial: metric already)
+fit of the SLAM camera positions onto the tag-frame ones (Umeyama, outliers dropped)
+moves the trajectory into the tag frame (x, y on the tag, z out of the table).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from server.pipeline.gripper import Fisheye
+
+MIN_SIGHTINGS = 5
+MIN_SPREAD_M = 0.03  # the cameras that saw the tag must span this much for a scale
+
+
+@dataclass(frozen=True)
+class TagFit:
+    R: np.ndarray
+    t: np.ndarray
+    scale: float
+    used: int
+    rms_m: float
+
+
+def detector(dictionary: int) -> cv2.aruco.ArucoDetector:
+    params = cv2.aruco.DetectorParameters()
+    params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+    return cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(dictionary), params)
+
+
+def tag_pose(
+    gray: np.ndarray, det: cv2.aruco.ArucoDetector, tag_id: int, size_m: float, cam: Fisheye
+) -> np.ndarray | None:
+    """T_cam_tag (4x4) of the tag in a frame, or None when it is not seen."""
+    corners, ids, _ = det.detectMarkers(gray)
+    if ids is None or tag_id not in ids.ravel():
+        return None
+    c = corners[list(ids.ravel()).index(tag_id)].reshape(1, 4, 2).astype(np.float64)
+    norm = cv2.fisheye.undistortPoints(c, cam.K, cam.D).reshape(4, 2)
+    s = size_m / 2
+    obj = np.array([[-s, s, 0], [s, s, 0], [s, -s, 0], [-s, -s, 0]], np.float64)
+    ok, rvec, tvec = cv2.solvePnP(obj, norm, np.eye(3), None, flags=cv2.SOLVEPNP_IPPE_SQUARE)
+    if not ok:
+        return None
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = cv2.Rodrigues(rvec)[0], tvec.ravel()
+    return T
+
+
+def umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool):
+    """s, R, t minimising |dst - (s R src + t)|^2."""
+    mu_s, mu_d = src.mean(0), dst.mean(0)
+    a, b = src - mu_s, dst - mu_d
+    U, D, Vt = np.linalg.svd(b.T @ a / len(src))
+    S = np.eye(3)
+    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
+        S[2, 2] = -1
+    R = U @ S @ Vt
+    s = float(np.trace(np.diag(D) @ S) / (a**2).sum(1).mean()) if with_scale else 1.0
+    return s, R, mu_d - s * R @ mu_s
+
+
+def fit_tag_frame(slam_pos: np.ndarray, tag_pos: np.ndarray, with_scale: bool) -> TagFit | None:
+    """The map from SLAM positions to tag-frame positions, or None when too few/too close."""
+    if len(slam_pos) < MIN_SIGHTINGS:
+        return None
+    if with_scale and np.linalg.norm(tag_pos.std(0)) < MIN_SPREAD_M:
+        return None
+    keep = np.ones(len(slam_pos), bool)
+    for _ in range(3):  # refit without the sightings far off the fit (IPPE flips, blur)
+        s, R, t = umeyama(slam_pos[keep], tag_pos[keep], with_scale)
+        err = np.linalg.norm(tag_pos - (s * slam_pos @ R.T + t), axis=1)
+        new = err <= max(3 * np.median(err[keep]), 0.01)
+        if new.sum() < MIN_SIGHTINGS or np.array_equal(new, keep):
+            break
+        keep = new
+    s, R, t = umeyama(slam_pos[keep], tag_pos[keep], with_scale)
+    err = np.linalg.norm(tag_pos[keep] - (s * slam_pos[keep] @ R.T + t), axis=1)
+    return TagFit(R, t, s, int(keep.sum()), float(np.sqrt((err**2).mean())))
