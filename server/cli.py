@@ -1,4 +1,4 @@
-"""`vitamin-server`: serve, import, token, process, sync-video."""
+"""`vitamin-server`: serve, import, token, process, sync-video, slam."""
 
 from __future__ import annotations
 
@@ -16,6 +16,8 @@ from server.config import ServerSettings
 app = typer.Typer(help="ViTaMIn processing server", no_args_is_help=True)
 token_app = typer.Typer(help="Bearer tokens", no_args_is_help=True)
 app.add_typer(token_app, name="token")
+slam_app = typer.Typer(help="SLAM tools (docs/slam.md)", no_args_is_help=True)
+app.add_typer(slam_app, name="slam")
 err = Console(stderr=True)
 
 
@@ -178,6 +180,37 @@ def sync_video(
     except (ValueError, OSError) as exc:
         _fail(str(exc))
     typer.echo(str(out))
+
+
+@slam_app.command("build-vocab")
+def slam_build_vocab(
+    sources: list[Path] = typer.Argument(..., help="videos and/or images of scenes"),
+    out: Path = typer.Option(..., "--out", help="vocabulary file to write (ORBvoc.txt)"),
+    frames_per_video: int = typer.Option(60, help="frames sampled from each video"),
+    k: int = typer.Option(10, help="branches per node"),
+    levels: int = typer.Option(6, help="tree depth (at least 5)"),
+    features: int = typer.Option(1000, help="ORB features per image"),
+) -> None:
+    """Train an ORB vocabulary (ORB-SLAM3's text format) for machines without ORBvoc.txt."""
+    from server.pipeline.slam.vocab import VocabularyError, build_vocabulary, training_images
+
+    with _progress() as progress:
+        task = progress.add_task("ORB features", total=None)
+
+        def counted():
+            for n, img in enumerate(training_images(sources, frames_per_video), 1):
+                progress.update(task, description=f"ORB features: {n} images")
+                yield img
+            progress.update(task, description="clustering (hierarchical k-majority)")
+
+        try:
+            figures = build_vocabulary(counted(), out, k=k, levels=levels, n_features=features)
+        except (VocabularyError, OSError) as exc:
+            _fail(str(exc))
+    typer.echo(
+        f"{out}: {figures['words']} words from {figures['descriptors']} descriptors of "
+        f"{figures['images']} images ({figures['stop_words']} stop words)"
+    )
 
 
 def _progress() -> Progress:

@@ -305,3 +305,65 @@ def write_slam_clip(
     out.mkdir(parents=True, exist_ok=True)
     write_gopro_chapters(frames, out, fisheye.size, fps, 1 / 240)
     return SlamClip(Path(session_dir), times, poses, is_blank, path.room)
+
+
+def write_slam_config(session_dir: Path, intrinsics: dict, size: tuple[int, int]) -> None:
+    """A session's gripper config (UMI's files, with the table tag) and `raw/slam/slam.yaml`
+    asking SLAM to run at `size` (the clips of the tests are already that small)."""
+    import json
+
+    import yaml
+
+    raw = Path(session_dir) / "raw"
+    (raw / "gripper").mkdir(parents=True, exist_ok=True)
+    aruco = {
+        "aruco_dict": {"predefined": "DICT_4X4_50"},
+        "marker_size_map": {0: 0.016, 1: 0.016, TABLE_TAG_ID: TABLE_TAG_M},
+    }
+    (raw / "gripper" / "aruco_config.yaml").write_text(yaml.safe_dump(aruco))
+    (raw / "gripper" / "gopro_intrinsics.json").write_text(json.dumps(intrinsics))
+    (raw / "slam").mkdir(parents=True, exist_ok=True)
+    (raw / "slam" / "slam.yaml").write_text(
+        yaml.safe_dump({"settings": {"width": size[0], "height": size[1]}})
+    )
+
+
+def write_episodes(session_dir: Path, clip: SlamClip, frames: list[tuple[int, int]]) -> None:
+    """`derived/episodes.json` with episodes over the given (first, last) GoPro frames."""
+    from server.pipeline.derived import EPISODES_JSON
+    from server.pipeline.episodes import EpisodeRecord
+
+    records = [
+        EpisodeRecord(
+            index=i,
+            start_ns=0,
+            stop_ns=0,
+            gopro_start_s=float(clip.times[a]),
+            gopro_stop_s=float(clip.times[b]),
+            valid=True,
+            reason="",
+            gopro_first_frame=a,
+            gopro_last_frame=b,
+            gopro_chapters=[],
+            streams={},
+            frames_file=None,
+        )  # fmt: skip
+        for i, (a, b) in enumerate(frames)
+    ]
+    derived = Path(session_dir) / "derived"
+    derived.mkdir(parents=True, exist_ok=True)
+    body = "[" + ",".join(r.model_dump_json() for r in records) + "]"
+    (derived / EPISODES_JSON).write_text(body)
+
+
+def ate(T_est: np.ndarray, T_true: np.ndarray) -> tuple[float, float, float]:
+    """(rmse m after a similarity alignment, path length m, the alignment's scale) over the
+    rows where the estimate is finite."""
+    from server.pipeline.slam.tag import umeyama
+
+    ok = np.isfinite(T_est).all(axis=(1, 2))
+    p, q = T_est[ok, :3, 3], T_true[ok, :3, 3]
+    s, R, t = umeyama(p, q, with_scale=True)
+    err = np.linalg.norm(q - (s * p @ R.T + t), axis=1)
+    path = float(np.linalg.norm(np.diff(T_true[:, :3, 3], axis=0), axis=1).sum())
+    return float(np.sqrt((err**2).mean())), path, s

@@ -20,9 +20,11 @@ from typing import Literal
 
 from pydantic import BaseModel, TypeAdapter, ValidationError
 
-from server.pipeline import gripper, stamps
+from server.pipeline import gripper, slam, stamps
+from server.pipeline.derived import SLAM_DIR
 from server.pipeline.episodes import EPISODES_JSON, FRAMES_DIR, EpisodeRecord, run_episodes
 from server.pipeline.imu import IMU_JSON, IMU_NPZ, ImuError, ImuSummary, run_imu
+from server.pipeline.stage import StageContext, StageRefused, StageSkipped
 from server.pipeline.sync import (
     PLAUSIBLE_DRIFT_PPM,
     SYNC_JSON,
@@ -37,7 +39,7 @@ from shared.mcapio import session_segments
 
 Progress = Callable[[float, str], None]
 # Bump a stage's version when its code changes what it writes.
-VERSIONS = {"sync": 2, "imu": 1, "episodes": 1, "gripper": 1}
+VERSIONS = {"sync": 2, "imu": 1, "episodes": 1, "gripper": 1, "slam": slam.STAGE.version}
 
 
 class ProcessingError(RuntimeError):
@@ -157,6 +159,8 @@ def process_session(session_dir: Path, progress: Progress | None = None) -> Proc
     )
     run.progress(0.8, "gripper: finger markers")
     _gripper_stage(run, session_dir, chapters, gopro)
+    run.progress(0.85, "slam: camera trajectory")
+    _slam_stage(run, session_dir)
     run.progress(1.0, "done")
     return _summary(session_dir, manifest.session_id, run, sync)
 
@@ -218,6 +222,19 @@ def _gripper_stage(run: _Runner, session_dir: Path, chapters, gopro: list[Path])
         for name in (gripper.WIDTH_NPZ, gripper.WIDTH_JSON):
             (derived / name).unlink(missing_ok=True)
         run.skipped("gripper", str(exc))
+
+
+def _slam_stage(run: _Runner, session_dir: Path) -> None:
+    """The declared `slam` stage (server.pipeline.slam.STAGE) until the stage graph runs it."""
+    stage, derived = slam.STAGE, session_dir / "derived"
+    ctx = StageContext(session_dir, progress=lambda f, m: run.progress(0.85 + 0.15 * f, m))
+    upstream = [derived / n for n in (SYNC_JSON, EPISODES_JSON, IMU_NPZ) if (derived / n).exists()]
+    try:
+        run.stage("slam", stage.inputs(ctx) + upstream, list(stage.outputs), lambda: stage.run(ctx))
+    except (StageSkipped, StageRefused) as exc:
+        shutil.rmtree(derived / SLAM_DIR, ignore_errors=True)
+        kind = "refused" if isinstance(exc, StageRefused) else "skipped"
+        run.skipped("slam", f"{kind}: {exc}")
 
 
 def _episode_records(derived: Path) -> list[EpisodeRecord]:
@@ -294,4 +311,10 @@ def render_summary_text(summary: ProcessSummary) -> str:
     if summary.gripper is not None:
         g = summary.gripper
         lines.append(f"gripper width: detected in {g.detection_rate:.0%} of {g.frames} frames")
+    lines += _slam_lines(summary)
     return "\n".join(lines)
+
+
+def _slam_lines(summary: ProcessSummary) -> list[str]:
+    report = next((r for r in summary.stages if r.name == "slam"), None)
+    return [f"slam: {report.detail}"] if report is not None and report.detail else []

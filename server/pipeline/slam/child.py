@@ -1,4 +1,4 @@
-"""The child process that runs ORB-SLAM3 (`python -m server.pipeline.slam.child JOB.json`).
+"""The child process that runs ORB-SLAM3 (`python -m server.pipeline.slam.child_main JOB.json`).
 
 ORB-SLAM3 ends its process on some inputs (exit(-1) on a bad vocabulary header, SIGABRT
 in preintegration), so it never runs in the server or a job worker: `runner` starts this
@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import io
 import sys
+import time
 from pathlib import Path
 
 import cv2
@@ -22,6 +23,7 @@ RESULT = "result.npz"
 SAVED_TRAJECTORY = "trajectory.txt"
 SAVED_KEYFRAMES = "keyframes.txt"
 ATLAS_NAME = "map_atlas"  # ORB-SLAM3 writes ./map_atlas.osa
+TRACKED_MARK = "TRACKING SAVED"  # printed once the results are on disk, before shutdown
 
 
 class ChildJob(BaseModel):
@@ -98,9 +100,14 @@ def run(job: ChildJob) -> None:
                 tag_T.append(T)
         if k % 20 == 0:
             print(f"PROGRESS {k} {n}", flush=True)
-    slam.shutdown()  # saves the atlas
-    slam.save_trajectory_euroc(SAVED_TRAJECTORY)
-    slam.save_keyframe_trajectory_euroc(SAVED_KEYFRAMES)
+    # ORB-SLAM3 sometimes dies while saving the atlas in shutdown(): save the trajectories
+    # and the per-frame results first (once local mapping has settled), then shut down.
+    time.sleep(1.0)
+    try:
+        slam.save_trajectory_euroc(SAVED_TRAJECTORY)
+        slam.save_keyframe_trajectory_euroc(SAVED_KEYFRAMES)
+    except RuntimeError:  # no map with keyframes (nothing tracked): every frame is lost
+        Path(SAVED_TRAJECTORY).unlink(missing_ok=True)
     buf = io.BytesIO()
     np.savez(
         buf,
@@ -114,8 +121,10 @@ def run(job: ChildJob) -> None:
     )
     Path(RESULT + ".part").write_bytes(buf.getvalue())
     Path(RESULT + ".part").replace(RESULT)
+    print(TRACKED_MARK, flush=True)
+    slam.shutdown()  # saves the atlas
     print(f"PROGRESS {n} {n}", flush=True)
 
 
-if __name__ == "__main__":
+def main() -> None:
     run(ChildJob.model_validate_json(Path(sys.argv[1]).read_bytes()))

@@ -10,7 +10,7 @@ import sys
 import threading
 from pathlib import Path
 
-from server.pipeline.slam.child import ChildJob
+from server.pipeline.slam.child import RESULT, TRACKED_MARK, ChildJob
 from server.pipeline.stage import Progress, StageRefused
 
 TAIL_LINES = 12
@@ -26,20 +26,24 @@ def _describe(rc: int) -> str:
     return f"exited with code {rc} ({rc - 256 if rc > 127 else rc})"
 
 
-def run_child(job: ChildJob, work: Path, progress: Progress, timeout_s: float) -> int:
-    """Run one ORB-SLAM3 pass in `work`; returns the number of maps in the atlas.
+def run_child(
+    job: ChildJob, work: Path, progress: Progress, timeout_s: float
+) -> tuple[int, str | None]:
+    """Run one ORB-SLAM3 pass in `work`; returns the number of maps in the atlas and, when
+    ORB-SLAM3 died in shutdown after the results were saved, a note saying so.
 
     Raises StageRefused with the exit code or signal and the tail of its output when the
-    child dies or times out.
+    child dies before its results are saved, or times out.
     """
     work.mkdir(parents=True, exist_ok=True)
     (work / "job.json").write_text(job.model_dump_json())
     stderr_path = work / "stderr.txt"
     tail: collections.deque[str] = collections.deque(maxlen=TAIL_LINES)
     maps = [1]
+    saved = False
     with open(stderr_path, "wb") as err:
         proc = subprocess.Popen(
-            [sys.executable, "-m", "server.pipeline.slam.child", "job.json"],
+            [sys.executable, "-m", "server.pipeline.slam.child_main", "job.json"],
             cwd=work,
             stdout=subprocess.PIPE,
             stderr=err,
@@ -61,6 +65,9 @@ def run_child(job: ChildJob, work: Path, progress: Progress, timeout_s: float) -
                     done, total = (int(x) for x in line.split()[1:3])
                     progress(done / max(1, total), f"slam: {done} of {total} frames")
                     continue
+                if line == TRACKED_MARK:
+                    saved = True
+                    continue
                 if m := MAPS_LINE.search(line):
                     maps[0] = int(m.group(1))
                 if line.strip():
@@ -71,9 +78,13 @@ def run_child(job: ChildJob, work: Path, progress: Progress, timeout_s: float) -
             if proc.poll() is None:
                 proc.kill()
                 proc.wait()
+    if rc != 0 and saved and not timed_out.is_set() and (work / RESULT).exists():
+        return maps[0], f"ORB-SLAM3 {_describe(rc)} while saving the atlas: no atlas written"
     if rc != 0:
         lines = stderr_path.read_text(errors="replace").splitlines()
-        last = [x for x in lines if x.strip()][-TAIL_LINES:] or list(tail)[-TAIL_LINES:]
+        noise = ("optional parameter does not exist", "RuntimeWarning")
+        lines = [x for x in lines if x.strip() and not any(n in x for n in noise)]
+        last = lines[-TAIL_LINES // 2 :] + list(tail)[-TAIL_LINES // 2 :]
         why = f"timed out after {timeout_s:.0f} s" if timed_out.is_set() else _describe(rc)
         raise StageRefused(f"ORB-SLAM3 {why}: " + " | ".join(last)[-1500:])
-    return maps[0]
+    return maps[0], None

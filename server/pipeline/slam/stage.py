@@ -227,7 +227,9 @@ def _run_orbslam3(ctx, chapters, times, episodes, t0):
         tag_every=cfg.tag_every,
     )
     t_track = time.monotonic()
-    maps = run_child(job, work, ctx.progress, cfg.timeout_s)
+    maps, crash = run_child(job, work, ctx.progress, cfg.timeout_s)
+    if crash:
+        notes.append(crash)
     tracking_s = time.monotonic() - t_track
     traj, result = _assemble(work, times, imu is not None, cfg)
     traj, scale_source, world, tag = _world_frame(traj, result, imu is not None, notes)

@@ -185,3 +185,37 @@ def check_vocabulary(path: Path, probe_lines: int = 50) -> None:
         fields = line.split()
         if len(fields) != 3 + DESCRIPTOR_BYTES or int(fields[0]) > n:
             raise VocabularyError(f"{path}: node line {n + 2} is not 'parent leaf 32 bytes weight'")
+
+
+IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff"}
+
+
+def training_images(
+    paths: list[Path], frames_per_video: int = 60, width: int | None = 960
+) -> Iterable[np.ndarray]:
+    """Grey images from image files and evenly spaced frames of videos (resized to `width`)."""
+    import av
+
+    def sized(gray: np.ndarray) -> np.ndarray:
+        if width is None or gray.shape[1] == width:
+            return gray
+        h = round(gray.shape[0] * width / gray.shape[1])
+        return cv2.resize(gray, (width, h), interpolation=cv2.INTER_AREA)
+
+    for path in map(Path, paths):
+        if path.suffix.lower() in IMAGE_SUFFIXES:
+            gray = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+            if gray is None:
+                raise VocabularyError(f"{path}: not a readable image")
+            yield sized(gray)
+            continue
+        try:
+            with av.open(str(path)) as container:
+                stream = container.streams.video[0]
+                total = stream.frames or 0
+                step = max(1, total // frames_per_video) if total else 1
+                for i, frame in enumerate(container.decode(stream)):
+                    if i % step == 0:
+                        yield sized(frame.to_ndarray(format="gray"))
+        except (av.error.FFmpegError, IndexError) as exc:
+            raise VocabularyError(f"{path}: not a readable video or image ({exc})") from exc

@@ -30,7 +30,13 @@ def processed(two_phase, tmp_path_factory):
 def test_first_run_runs_every_stage(processed):
     _, summary, progress = processed
     status = {r.name: r.status for r in summary.stages}
-    assert status == {"sync": "ran", "imu": "skipped", "episodes": "ran", "gripper": "skipped"}
+    assert status == {
+        "sync": "ran",
+        "imu": "skipped",
+        "episodes": "ran",
+        "gripper": "skipped",
+        "slam": "skipped",
+    }
     assert [f for f, _ in progress] == sorted(f for f, _ in progress)
     assert progress[-1][0] == 1.0
     text = render_summary_text(summary)

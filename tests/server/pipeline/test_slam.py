@@ -1,0 +1,229 @@
+"""The `slam` stage on rendered fisheye clips with a known trajectory (real ORB-SLAM3 in a
+child process, real MP4 files); small clips at 640x480 and a small vocabulary keep it fast."""
+
+from __future__ import annotations
+
+import csv
+import io
+import os
+
+import numpy as np
+import pytest
+
+from server.pipeline.derived import (
+    IMU_NPZ,
+    SLAM_ATLAS,
+    SLAM_JSON,
+    SLAM_TRAJECTORY_CSV,
+    SLAM_TRAJECTORY_TUM,
+)
+from server.pipeline.gripper import fisheye_for
+from server.pipeline.slam import STAGE
+from server.pipeline.slam.config import VOCAB_ENV
+from server.pipeline.slam.summary import SlamSummary
+from server.pipeline.slam.trajectory import CSV_COLUMNS, read_umi_csv
+from server.pipeline.slam.vocab import build_vocabulary
+from server.pipeline.stage import StageContext, StageRefused, StageSkipped
+from synth.gopro_session import SYNTHETIC_INTRINSICS
+from synth.slam_scene import (
+    ScenePath,
+    ate,
+    vocabulary_images,
+    write_episodes,
+    write_slam_clip,
+    write_slam_config,
+)
+
+SIZE = (640, 480)
+CAM = fisheye_for(SYNTHETIC_INTRINSICS, SIZE)
+needs_orbslam3 = pytest.mark.skipif(
+    __import__("importlib").util.find_spec("pyorbslam3") is None,
+    reason="pyorbslam3 has wheels for CPython 3.11 x86_64 only (the slam extra)",
+)
+
+
+@pytest.fixture(scope="session")
+def vocabulary(tmp_path_factory):
+    """A small vocabulary trained on a different room (k=10, L=6)."""
+    path = tmp_path_factory.mktemp("vocab") / "ORBvoc.txt"
+    build_vocabulary(vocabulary_images(CAM, n=12), path, n_features=1000)
+    return path
+
+
+def _session(tmp_path, name="s"):
+    session = tmp_path / "sessions" / name
+    write_slam_config(session, SYNTHETIC_INTRINSICS, SIZE)
+    return session
+
+
+def _summary(session) -> SlamSummary:
+    return SlamSummary.model_validate_json((session / "derived" / SLAM_JSON).read_bytes())
+
+
+@pytest.fixture(scope="module")
+def tracked_run(tmp_path_factory, vocabulary):
+    """240 frames (1 m of path), a 25-frame blank stretch inside episode 1; SLAM run once.
+
+    The blank comes late: ORB-SLAM3 drops a monocular map of 10 keyframes or fewer at the
+    first lost frame, so the map must be made before it."""
+    tmp = tmp_path_factory.mktemp("slam")
+    session = _session(tmp)
+    clip = write_slam_clip(session, CAM, 240, blank=((190, 215),), path=ScenePath(period_s=8.0))
+    write_episodes(session, clip, [(15, 150), (140, 239)])
+    os.environ[VOCAB_ENV] = str(vocabulary)
+    try:
+        detail = STAGE.run(StageContext(session))
+    finally:
+        del os.environ[VOCAB_ENV]
+    return session, clip, detail
+
+
+@needs_orbslam3
+def test_tracks_a_rendered_clip_with_small_error(tracked_run):
+    session, clip, detail = tracked_run
+    traj = read_umi_csv(session / "derived" / SLAM_TRAJECTORY_CSV)
+    assert len(traj) == 240 and list(traj.frame_idx) == list(range(240))
+    s = _summary(session)
+    assert s.mode == "mono" and s.source == "orbslam3" and "mono" in detail
+    ep0 = s.episodes[0]
+    assert ep0.frames == 136 and ep0.tracked >= 0.95 * ep0.frames, ep0
+    truth = clip.tag_frame_truth()
+    sighted = ~clip.blank & traj.tracked
+    rmse, path, _ = ate(np.where(sighted[:, None, None], traj.T_wc, np.nan), truth)
+    assert rmse < 0.04, f"ATE {rmse:.3f} m over {path:.2f} m"
+    # before the blank stretch (no relocalisation yet) it is sub-centimetre
+    rmse0, path0, _ = ate(traj.T_wc[15:151], truth[15:151])
+    assert rmse0 < 0.015, f"episode 0: ATE {rmse0:.3f} m over {path0:.2f} m"
+    # the table tag gives the world frame and the metric scale: no alignment needed
+    direct = np.linalg.norm(
+        traj.T_wc[sighted, :3, 3] - clip.tag_frame_truth()[sighted, :3, 3], axis=1
+    )
+    assert s.world_frame == "table_tag" and s.scale_source == "tag"
+    assert np.sqrt((direct**2).mean()) < 0.06
+    # ORB-SLAM3 sometimes dies saving the atlas after a relocalisation: then a note says so
+    atlas = session / "derived" / SLAM_ATLAS
+    assert atlas.exists() or any("no atlas written" in n for n in s.notes)
+
+
+@needs_orbslam3
+def test_a_blank_stretch_inside_an_episode_gives_lost_frames(tracked_run):
+    session, clip, _ = tracked_run
+    s = _summary(session)
+    ep1 = s.episodes[1]
+    assert ep1.lost >= 25, ep1  # every blank frame, at least
+    traj = read_umi_csv(session / "derived" / SLAM_TRAJECTORY_CSV)
+    assert traj.lost[clip.blank].all()
+    assert np.isfinite(traj.T_wc[~traj.lost]).all()
+
+
+@needs_orbslam3
+def test_outputs_follow_umis_columns_and_tum(tracked_run):
+    session, _, _ = tracked_run
+    text = (session / "derived" / SLAM_TRAJECTORY_CSV).read_text()
+    rows = list(csv.reader(io.StringIO(text)))
+    assert tuple(rows[0]) == CSV_COLUMNS
+    lost = [r for r in rows[1:] if r[3] == "True"]
+    assert all(r[5:8] == ["0.000000000"] * 3 and r[11] == "1.000000000" for r in lost)
+    tum = np.loadtxt(session / "derived" / SLAM_TRAJECTORY_TUM)
+    assert len(tum) == len(rows) - 1 - len(lost)
+    assert any(r[4] == "True" for r in rows[1:])  # keyframes flagged
+
+
+def test_a_users_trajectory_is_used_as_it_is(tmp_path):
+    session = tmp_path / "sessions" / "u"
+    write_slam_clip(session, CAM, 20, textured=False)
+    header = ",".join(CSV_COLUMNS)
+    body = "".join(
+        f"{i},{i / 59.94:.6f},2,False,False,{0.01 * i},0.5,0.25,0.0,0.0,0.0,1.0\n"
+        for i in range(20)
+    )
+    (session / "raw" / "slam").mkdir(parents=True)
+    user = session / "raw" / "slam" / "camera_trajectory.csv"
+    user.write_text(header + "\n" + body)
+    detail = STAGE.run(StageContext(session))
+    assert (session / "derived" / SLAM_TRAJECTORY_CSV).read_bytes() == user.read_bytes()
+    s = _summary(session)
+    assert s.source == "user" and s.scale_source == "user" and s.tracked == 20
+    assert "user trajectory" in detail
+    tum = np.loadtxt(session / "derived" / SLAM_TRAJECTORY_TUM)
+    assert np.allclose(tum[:, 1], 0.01 * np.arange(20))
+
+
+def test_a_users_tum_file_lands_on_the_video_frames(tmp_path):
+    session = tmp_path / "sessions" / "t"
+    write_slam_clip(session, CAM, 20, textured=False)
+    (session / "raw" / "slam").mkdir(parents=True)
+    rows = [f"{i / 59.94 + 0.001:.6f} {i * 0.1} 0 0 0 0 0 1" for i in range(5, 15)]
+    (session / "raw" / "slam" / "camera_trajectory.tum").write_text("\n".join(rows))
+    STAGE.run(StageContext(session))
+    traj = read_umi_csv(session / "derived" / SLAM_TRAJECTORY_CSV)
+    assert list(np.flatnonzero(traj.tracked)) == list(range(5, 15))
+    assert np.allclose(traj.T_wc[5:15, 0, 3], 0.1 * np.arange(5, 15))
+
+
+@needs_orbslam3
+def test_missing_vocabulary_skips_saying_where_to_put_it(tmp_path, monkeypatch):
+    monkeypatch.delenv(VOCAB_ENV, raising=False)
+    session = _session(tmp_path)
+    write_slam_clip(session, CAM, 5, textured=False)
+    with pytest.raises(StageSkipped) as exc:
+        STAGE.run(StageContext(session))
+    why = str(exc.value)
+    assert VOCAB_ENV in why and "config/slam/ORBvoc.txt" in why and "Vocabulary/" in why
+
+
+@needs_orbslam3
+def test_missing_gripper_config_skips(tmp_path, vocabulary, monkeypatch):
+    monkeypatch.setenv(VOCAB_ENV, str(vocabulary))
+    session = tmp_path / "sessions" / "g"
+    write_slam_clip(session, CAM, 5, textured=False)
+    with pytest.raises(StageSkipped, match="gripper config"):
+        STAGE.run(StageContext(session))
+
+
+@needs_orbslam3
+def test_a_broken_vocabulary_is_refused_with_the_reason(tmp_path, monkeypatch):
+    bad = tmp_path / "ORBvoc.txt"
+    bad.write_text("this is not a vocabulary\n0 1 2 3\n")
+    monkeypatch.setenv(VOCAB_ENV, str(bad))
+    session = _session(tmp_path)
+    write_slam_clip(session, CAM, 30, textured=False)
+    with pytest.raises(StageRefused, match="first line must be"):
+        STAGE.run(StageContext(session))
+
+
+@needs_orbslam3
+def test_a_settings_file_orbslam3_dies_on_is_refused_and_the_parent_survives(
+    tmp_path, vocabulary, monkeypatch
+):
+    monkeypatch.setenv(VOCAB_ENV, str(vocabulary))
+    session = _session(tmp_path)
+    write_slam_clip(session, CAM, 30, textured=False)
+    # ORB-SLAM3 ends the process when a count is not an integer
+    (session / "raw" / "slam" / "orbslam3.yaml").write_text(
+        '%YAML:1.0\nFile.version: "1.0"\nCamera.type: "KannalaBrandt8"\nCamera.fps: 59.94\n'
+    )
+    with pytest.raises(StageRefused) as exc:
+        STAGE.run(StageContext(session))
+    assert "ORB-SLAM3" in str(exc.value) and (
+        "exited" in str(exc.value) or "killed" in str(exc.value)
+    )
+    assert os.getpid() > 0  # still here: the crash stayed in the child
+
+
+@needs_orbslam3
+def test_no_texture_loses_every_frame_and_bad_imu_falls_back_to_mono(
+    tmp_path, vocabulary, monkeypatch
+):
+    monkeypatch.setenv(VOCAB_ENV, str(vocabulary))
+    session = _session(tmp_path)
+    clip = write_slam_clip(session, CAM, 60, textured=False)
+    write_episodes(session, clip, [(0, 59)])
+    t = np.arange(0, 1.0, 1 / 200)
+    t = t[(t < 0.3) | (t > 0.6)]  # a 300 ms gap
+    np.savez(session / "derived" / IMU_NPZ, t_s=t, gyro=np.zeros((len(t), 3)),
+             accel=np.tile([0, 0, 9.81], (len(t), 1)))  # fmt: skip
+    STAGE.run(StageContext(session))
+    s = _summary(session)
+    assert s.tracked == 0 and s.episodes[0].lost == 60 and s.episodes[0].scale_source == "none"
+    assert s.mode == "mono" and any("IMU gap" in n and "monocular" in n for n in s.notes)
