@@ -6,8 +6,12 @@
    with the device uploader; the server verifies it;
 3. render the synthetic GoPro clip of the same scene (its clock offset and drifting by a
    known amount) and upload it as the user would from the web page (tus);
-4. wait for the processing job the server queues, and compare the recovered clock mapping
-   with the truth.
+4. wait for the processing job the server queues, and compare the recovered clock mapping,
+   the gripper width and the SLAM camera trajectory with the truth.
+
+Between the sync phases the synthetic GoPro films a textured room with the table tag,
+along a known path, through the fisheye lens; the data root's ORB vocabulary is trained
+first on a different room (`vitamin-server slam build-vocab` does the same from videos).
 
 Writes `demo-output/` afresh and leaves nothing running.
 """
@@ -29,8 +33,12 @@ from rich.table import Table
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from server.pipeline.derived import SLAM_JSON, SLAM_TRAJECTORY_CSV  # noqa: E402
 from server.pipeline.gripper import WIDTH_NPZ as GRIPPER_WIDTH_NPZ  # noqa: E402
 from server.pipeline.process import process_session, render_summary_text  # noqa: E402
+from server.pipeline.slam.summary import SlamSummary  # noqa: E402
+from server.pipeline.slam.trajectory import read_umi_csv  # noqa: E402
+from server.pipeline.slam.vocab import build_vocabulary  # noqa: E402
 from shared.clock import ns_from_datetime  # noqa: E402
 from synth.gopro_session import (  # noqa: E402
     GoproClock,
@@ -40,6 +48,7 @@ from synth.gopro_session import (  # noqa: E402
 )
 from synth.live import UploadDemo, upload_demo  # noqa: E402
 from synth.recorded import SyntheticSession, record_synthetic_session  # noqa: E402
+from synth.slam_scene import ScenePath, ate, room_scene, vocabulary_images  # noqa: E402
 
 OUT = REPO / "demo-output"
 
@@ -50,6 +59,8 @@ GOPRO_DRIFT_PPM = 40.0
 GOPRO_SIZE = (960, 720)
 SYNC_PHASE_S = 6.0  # the README asks for 10 s; 6 s keeps the demo short and meets the goal
 GRIPPER_CONFIG = OUT / "server" / "config" / "gripper"
+SLAM_VOCAB = OUT / "server" / "config" / "slam" / "ORBvoc.txt"
+SCENE_PATH = ScenePath(period_s=10.0)  # the GoPro's path through the room
 
 
 def main() -> int:
@@ -151,6 +162,13 @@ def render_gopro(console: Console, session: SyntheticSession) -> Path:
     # The data root's gripper config (UMI's file formats), the camera it describes, and the
     # fingers closing and opening in every episode, seen by the GoPro between the phases.
     fisheye = write_gripper_config(GRIPPER_CONFIG, GOPRO_SIZE, range_m=(0.02, 0.08))
+    t1 = time.monotonic()
+    figures = build_vocabulary(vocabulary_images(fisheye), SLAM_VOCAB)
+    console.print(
+        f"  ORB vocabulary {SLAM_VOCAB}: {figures['words']} words from {figures['images']} "
+        f"frames of another room ({time.monotonic() - t1:.0f} s)"
+    )
+    fingers = finger_scene(fisheye, lambda t_ns: true_width_m(session, t_ns))
     render_gopro_clip(
         session.screen,
         out,
@@ -158,7 +176,7 @@ def render_gopro(console: Console, session: SyntheticSession) -> Path:
         session_stop_ns=stop_ns + 500_000_000,
         drift_ppm=GOPRO_DRIFT_PPM,
         size=GOPRO_SIZE,
-        scene=finger_scene(fisheye, lambda t_ns: true_width_m(session, t_ns)),
+        scene=room_scene(fisheye, start_ns, SCENE_PATH, fingers),
     )
     console.print(
         f"  {out} ({out.stat().st_size / 1e6:.1f} MB, {time.monotonic() - t0:.0f} s to render): "
@@ -180,7 +198,7 @@ def send_gopro(console: Console, demo: UploadDemo, session: SyntheticSession, pa
 
 def wait_for_processing(console: Console, demo: UploadDemo, session: SyntheticSession) -> None:
     console.rule(
-        "[bold]4. Process[/bold] (the job the server queued: sync, episodes, IMU, gripper)"
+        "[bold]4. Process[/bold] (the job the server queued: sync, episodes, IMU, gripper, SLAM)"
     )
     sid = session.manifest.session_id
     headers = {"Authorization": f"Bearer {demo.user_token}"}
@@ -199,6 +217,7 @@ def wait_for_processing(console: Console, demo: UploadDemo, session: SyntheticSe
     console.print(render_summary_text(summary))
     truth = compare_with_truth(console, session, summary.sync)
     compare_widths(console, session, truth, OUT / "server" / "sessions" / sid / "derived")
+    compare_trajectory(console, session, truth, OUT / "server" / "sessions" / sid / "derived")
     console.print(f"\nSee it on the web page: {demo.session_urls[0]}")
     console.print(f"Outputs: {OUT / 'server' / 'sessions' / sid / 'derived'}")
 
@@ -239,6 +258,39 @@ def compare_widths(
         f"{len(error_mm)} episode frames; error against the rendered width median "
         f"{np.median(error_mm):.2f} mm, max {error_mm.max():.2f} mm"
     )
+
+
+def compare_trajectory(
+    console: Console, session: SyntheticSession, truth: GoproClock, derived: Path
+) -> None:
+    """The SLAM camera trajectory against the rendered path, over the frames SLAM was fed."""
+    path = derived / SLAM_TRAJECTORY_CSV
+    if not path.exists():
+        console.print("  slam: no trajectory (see the stages above)")
+        return
+    traj = read_umi_csv(path)
+    summary = SlamSummary.model_validate_json((derived / SLAM_JSON).read_bytes())
+    start_ns = ns_from_datetime(session.manifest.started_at)
+    session_s = (truth.offset_ns - start_ns) / 1e9 + truth.scale * traj.t_s
+    true_T = SCENE_PATH.poses(session_s)
+    T_wt = np.eye(4)
+    T_wt[:3, 3] = SCENE_PATH.room.tag_centre
+    true_T = np.einsum("ij,njk->nik", np.linalg.inv(T_wt), true_T)  # in the table tag's frame
+    fed = traj.state >= 0
+    rmse, length, scale = ate(traj.T_wc[fed], true_T[fed])
+    direct = np.linalg.norm(traj.T_wc[traj.tracked, :3, 3] - true_T[traj.tracked, :3, 3], axis=1)
+    console.print(
+        f"  slam ({summary.mode}, scale from {summary.scale_source}, world: "
+        f"{summary.world_frame}): tracked {traj.tracked[fed].mean():.1%} of {fed.sum()} frames "
+        f"outside the sync phases, {summary.tracking_fps or 0:.0f} frames/s"
+    )
+    console.print(
+        f"    ATE {rmse * 100:.2f} cm = {100 * rmse / length:.2f} % of the {length:.2f} m path "
+        f"after a similarity fit (scale {scale:.3f}); in the tag's frame as written "
+        f"{np.sqrt((direct**2).mean()) * 100:.2f} cm"
+    )
+    for e in summary.episodes:
+        console.print(f"    episode {e.index}: {e.tracked} of {e.frames} frames tracked")
 
 
 if __name__ == "__main__":

@@ -367,3 +367,26 @@ def ate(T_est: np.ndarray, T_true: np.ndarray) -> tuple[float, float, float]:
     err = np.linalg.norm(q - (s * p @ R.T + t), axis=1)
     path = float(np.linalg.norm(np.diff(T_true[:, :3, 3], axis=0), axis=1).sum())
     return float(np.sqrt((err**2).mean())), path, s
+
+
+def room_scene(
+    fisheye: Fisheye,
+    start_ns: int,
+    path: ScenePath | None = None,
+    fingers=None,
+):
+    """A `synth.gopro_session.Scene` (session ns -> grey frame): the room along `path` at
+    (t - start_ns) seconds, with the finger markers of `fingers` (another Scene, drawn on
+    a flat grey) laid over it."""
+    path = path or ScenePath()
+    renderer = RoomRenderer(path.room, fisheye)
+
+    def scene(t_ns: int) -> np.ndarray:
+        img = renderer.render(path.pose((t_ns - start_ns) / 1e9))
+        if fingers is not None:
+            over = fingers(t_ns)
+            drawn = cv2.dilate((np.abs(over.astype(np.int16) - 90) > 6).astype(np.uint8), None)
+            img = np.where(drawn > 0, over, img)
+        return img
+
+    return scene

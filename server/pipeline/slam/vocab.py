@@ -152,6 +152,7 @@ def build_vocabulary(
     parents, node_bits, leaf_of = build_tree(d, k, levels, seed)
     weights = idf_weights(leaf_of, np.concatenate(image_of), len(parents))
     text = vocabulary_text(parents, node_bits, weights, k, levels)
+    Path(out).parent.mkdir(parents=True, exist_ok=True)
     write_atomic(Path(out), text.encode())
     leaves = int(len(np.unique(leaf_of)))
     return {
