@@ -8,8 +8,8 @@ config's `gopro_intrinsics.json` scaled to the frame size, valid past 90 degrees
 against the box and the table top, and the textures sampled with one `cv2.remap`.
 
 `ScenePath` is a smooth camera path above the table (camera-to-world poses, OpenCV camera
-axes: x right, y down, z forward), the motion of a hand-held gripper. `imu_samples`
-gives the gyroscope and accelerometer a camera-fixed IMU would measure along it.
+axes: x right, y down, z forward), the motion of a hand-held gripper. `write_imu`
+writes what an IMU fixed to the camera measures along it.
 """
 
 from __future__ import annotations
@@ -228,16 +228,6 @@ class ScenePath:
         T[:, :3, 0], T[:, :3, 1], T[:, :3, 2], T[:, :3, 3] = x, y, z, pos
         return T
 
-    def imu_samples(self, t: np.ndarray, dt: float = 1e-3) -> tuple[np.ndarray, np.ndarray]:
-        """(gyro rad/s, accel m/s^2) of a camera-fixed IMU (camera axes) at times t."""
-        t = np.asarray(t, np.float64)
-        T0, T1, T2 = self.poses(t - dt), self.poses(t), self.poses(t + dt)
-        r0, r2 = Rotation.from_matrix(T0[:, :3, :3]), Rotation.from_matrix(T2[:, :3, :3])
-        gyro = (r0.inv() * r2).as_rotvec() / (2 * dt)  # body rates (frame at t-dt ~ at t)
-        acc_w = (T2[:, :3, 3] - 2 * T1[:, :3, 3] + T0[:, :3, 3]) / dt**2
-        accel = np.einsum("nji,nj->ni", T1[:, :3, :3], acc_w - GRAVITY)
-        return gyro, accel
-
 
 def blank_frame(fisheye: Fisheye, level: int = 128) -> np.ndarray:
     """A frame with nothing to track (a lens cap, a white wall)."""
@@ -390,3 +380,25 @@ def room_scene(
         return img
 
     return scene
+
+
+def write_imu(
+    session_dir: Path, path: ScenePath, duration_s: float, T_b_c: np.ndarray, rate_hz=200.0
+) -> Path:
+    """`derived/gopro_imu.npz` as the `imu` stage writes it: what an IMU rigidly mounted at
+    `T_b_c` (camera -> body) from the camera measures along `path` (gyro rad/s, accel m/s^2
+    with gravity, body axes), noise-free."""
+    from server.pipeline.derived import IMU_NPZ
+
+    t = np.arange(0.0, duration_s, 1 / rate_hz)
+    T_cb = np.linalg.inv(T_b_c)
+    dt = 1e-3
+    T0, T1, T2 = (np.einsum("nij,jk->nik", path.poses(t + d), T_cb) for d in (-dt, 0.0, dt))
+    r0, r2 = Rotation.from_matrix(T0[:, :3, :3]), Rotation.from_matrix(T2[:, :3, :3])
+    gyro = (r0.inv() * r2).as_rotvec() / (2 * dt)
+    acc_w = (T2[:, :3, 3] - 2 * T1[:, :3, 3] + T0[:, :3, 3]) / dt**2
+    accel = np.einsum("nji,nj->ni", T1[:, :3, :3], acc_w - GRAVITY)
+    out = Path(session_dir) / "derived" / IMU_NPZ
+    out.parent.mkdir(parents=True, exist_ok=True)
+    np.savez(out, t_s=t, gyro=gyro, accel=accel)
+    return out

@@ -81,6 +81,7 @@ def run(job: ChildJob) -> None:
     sensor = pos.Sensor.IMU_MONOCULAR if imu is not None else pos.Sensor.MONOCULAR
     slam = pos.Slam(job.vocabulary, job.settings, sensor)
     n = len(job.frames)
+    loop_start = time.monotonic()
     idx, ts, states, poses, tag_idx, tag_T = [], [], [], [], [], []
     prev_t = None
     for k, (i, t, gray) in enumerate(_frames(job, times, chapters)):
@@ -100,6 +101,7 @@ def run(job: ChildJob) -> None:
                 tag_T.append(T)
         if k % 20 == 0:
             print(f"PROGRESS {k} {n}", flush=True)
+    loop_s = time.monotonic() - loop_start
     # ORB-SLAM3 sometimes dies while saving the atlas in shutdown(): save the trajectories
     # and the per-frame results first (once local mapping has settled), then shut down.
     time.sleep(1.0)
@@ -118,6 +120,7 @@ def run(job: ChildJob) -> None:
         tag_frame_idx=np.asarray(tag_idx, np.int64),
         T_cam_tag=np.asarray(tag_T, np.float64).reshape(-1, 4, 4),
         inertial=np.asarray(imu is not None),
+        loop_s=np.asarray(loop_s),
     )
     Path(RESULT + ".part").write_bytes(buf.getvalue())
     Path(RESULT + ".part").replace(RESULT)

@@ -230,7 +230,7 @@ def _run_orbslam3(ctx, chapters, times, episodes, t0):
     maps, crash = run_child(job, work, ctx.progress, cfg.timeout_s)
     if crash:
         notes.append(crash)
-    tracking_s = time.monotonic() - t_track
+    tracking_s = time.monotonic() - t_track  # with the child's start and vocabulary load
     traj, result = _assemble(work, times, imu is not None, cfg)
     traj, scale_source, world, tag = _world_frame(traj, result, imu is not None, notes)
     summary = _summarise(
@@ -241,7 +241,8 @@ def _run_orbslam3(ctx, chapters, times, episodes, t0):
     summary.fed_frames = len(fed)
     summary.maps = maps
     summary.map_resets = _map_resets(result["state"])
-    summary.tracking_fps = len(fed) / tracking_s if tracking_s > 0 else None
+    loop_s = float(result.get("loop_s", tracking_s))
+    summary.tracking_fps = len(fed) / loop_s if loop_s > 0 else None
     summary.tag_sightings, summary.tag_rms_m, summary.tag_scale = tag
     if (work / f"{ATLAS_NAME}.osa").exists():
         (work / f"{ATLAS_NAME}.osa").replace(ctx.derived / SLAM_ATLAS)

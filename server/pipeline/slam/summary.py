@@ -35,6 +35,8 @@ class SlamSummary(BaseModel):
     tag_rms_m: float | None = None
     tag_scale: float | None = Field(None, description="metres per SLAM unit from the tag")
     seconds: float = 0.0
-    tracking_fps: float | None = None
+    tracking_fps: float | None = Field(
+        None, description="frames/s of the decode + track loop (vocabulary load left out)"
+    )
     episodes: list[EpisodeSlam] = Field(default_factory=list)
     notes: list[str] = Field(default_factory=list)

@@ -31,7 +31,9 @@ class TagFit:
 
 def detector(dictionary: int) -> cv2.aruco.ArucoDetector:
     params = cv2.aruco.DetectorParameters()
-    params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+    # AprilTag's edge refinement: the least biased corners on rendered fisheye frames (tag
+    # distance +2.0 %, against +2.8 % subpixel, +3.2 % none; bench/bench_slam.py's scene)
+    params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_APRILTAG
     return cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(dictionary), params)
 
 
