@@ -277,7 +277,6 @@ def _assemble(work: Path, times: np.ndarray, inertial: bool, cfg: SlamConfig):
     T = np.full((n, 4, 4), np.nan)
     saved = read_tum(work / SAVED_TRAJECTORY) if (work / SAVED_TRAJECTORY).exists() else None
     keyframe = np.zeros(n, bool)
-    fed_t = result["t_s"]
     if saved is not None and len(saved):
         rows = saved.copy()
         rows[:, 0] *= 1e-9  # ORB-SLAM3's EuRoC files hold nanoseconds
@@ -291,7 +290,6 @@ def _assemble(work: Path, times: np.ndarray, inertial: bool, cfg: SlamConfig):
             keyframe[~from_tum(np.column_stack([kf[:, 0] * 1e-9, kf[:, 1:]]), times).lost] = True
     tracked = np.isin(state, TRACKED_STATES) & np.isfinite(T).all(axis=(1, 2))
     T[~tracked] = np.nan
-    del fed_t
     traj = Trajectory(np.arange(n), times.copy(), state, ~tracked, keyframe & tracked, T)
     return traj, result
 
