@@ -227,3 +227,26 @@ def test_no_texture_loses_every_frame_and_bad_imu_falls_back_to_mono(
     s = _summary(session)
     assert s.tracked == 0 and s.episodes[0].lost == 60 and s.episodes[0].scale_source == "none"
     assert s.mode == "mono" and any("IMU gap" in n and "monocular" in n for n in s.notes)
+
+
+def test_build_vocab_cli_writes_a_vocabulary_orbslam3_can_read(tmp_path):
+    import cv2
+    from typer.testing import CliRunner
+
+    from server.cli import app
+    from server.pipeline.slam.vocab import check_vocabulary
+
+    images = []
+    for i, img in enumerate(vocabulary_images(CAM, n=3)):
+        images.append(tmp_path / f"view{i}.png")
+        cv2.imwrite(str(images[-1]), img)
+    out = tmp_path / "config" / "ORBvoc.txt"
+    result = CliRunner().invoke(app, ["slam", "build-vocab", *map(str, images), "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    assert "words from" in result.output
+    check_vocabulary(out)  # header k=10 L=6, node lines of 32 bytes
+    assert out.read_text().splitlines()[0] == "10 6 0 0" and not out.read_text().endswith("\n")
+    bad = CliRunner().invoke(
+        app, ["slam", "build-vocab", str(tmp_path / "none.mp4"), "--out", str(out)]
+    )
+    assert bad.exit_code == 1 and "not a readable video" in bad.output
