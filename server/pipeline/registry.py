@@ -3,7 +3,7 @@ orders them by what they need and use; this order only breaks ties."""
 
 from __future__ import annotations
 
-from server.pipeline import episodes, gripper, imu, sync
+from server.pipeline import episodes, gripper, imu, slam, sync
 from server.pipeline import filter as episode_filter
 from server.pipeline.stage import Stage
 
@@ -12,5 +12,6 @@ STAGES: tuple[Stage, ...] = (
     imu.STAGE,
     episodes.STAGE,
     gripper.STAGE,
+    slam.STAGE,
     episode_filter.STAGE,
 )

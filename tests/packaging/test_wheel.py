@@ -17,7 +17,7 @@ import pytest
 REPO = Path(__file__).resolve().parents[2]
 PRODUCT = ("shared", "device", "server")
 # what each package may import, beyond the standard library and the packages it builds on
-EXTRAS = {"shared": (), "device": ("device",), "server": ("server", "slam", "train")}
+EXTRAS = {"shared": (), "device": ("device",), "server": ("server", "slam", "export", "train")}
 # shared/ is installed with the device or the server extra, never alone: it may use what both
 # of them install (shared.sync_markers draws and finds the markers with OpenCV)
 BOTH_SIDES = ("device", "server")

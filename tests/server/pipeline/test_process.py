@@ -35,6 +35,7 @@ def test_first_run_runs_every_stage(processed):
         "imu": "skipped",
         "episodes": "ran",
         "gripper": "skipped",
+        "slam": "skipped",
         "filter": "ran",
     }
     assert [f for f, _ in progress] == sorted(f for f, _ in progress)
