@@ -79,6 +79,7 @@ def main() -> int:
         wait_for_processing(console, demo, session)
     finally:
         demo.server.stop()
+    export_datasets(console, session.manifest.session_id)
     return 0
 
 
@@ -225,6 +226,32 @@ def wait_for_processing(console: Console, demo: UploadDemo, session: SyntheticSe
     compare_trajectory(console, session, truth, derived)
     console.print(f"\nSee it on the web page: {demo.session_urls[0]}")
     console.print(f"Outputs: {derived_dir(OUT / 'server' / 'sessions' / sid)}")
+
+
+def export_datasets(console: Console, sid: str) -> dict[str, Path]:
+    """All three dataset formats from the demo's session (docs/exports.md)."""
+    from server.exports.errors import ExportError
+    from server.exports.registry import FORMATS
+    from server.exports.run import export_sessions
+
+    console.rule("[bold]5. Export[/bold] (UMI replay buffer, LeRobot v3, pre-training set)")
+    session_dir, exports = OUT / "server" / "sessions" / sid, OUT / "server" / "exports"
+    targets = {"umi": "dataset.zarr.zip", "lerobot": "lerobot", "pretrain": "pretrain.zarr.zip"}
+    written = {}
+    for name, target in targets.items():
+        try:
+            r = export_sessions([session_dir], name, exports / target, force=True)
+        except ExportError as exc:
+            console.print(f"  {name}: not written: {exc}")
+            continue
+        s = r.provenance.stats
+        written[name] = r.path
+        console.print(
+            f"  {name:<8} {r.path}: {s.episodes} episodes, {s.frames} frames, "
+            f"{r.bytes / 1e6:.1f} MB\n           keys {', '.join(s.keys)}"
+            f"\n           train: {FORMATS[name].train_hint}"
+        )
+    return written
 
 
 def compare_with_truth(console: Console, session: SyntheticSession, sync) -> GoproClock:

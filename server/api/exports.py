@@ -19,7 +19,6 @@ from server.exports.errors import ExportError
 from server.exports.listing import ExportView, export_path, list_exports
 from server.exports.registry import FORMATS
 from server.exports.spec import ExportOptions
-from server.jobs import enqueue
 from server.security import Principal, authenticate, require_user
 from server.sessions import JobView, job_view
 
@@ -83,9 +82,10 @@ def queue_export(
 ) -> JobView:
     """Queue an export job; its progress is the job's (GET /api/v1/jobs/{id})."""
     params = body.model_dump(mode="json", exclude_none=True)
-    with ctx.catalog.session() as s:
-        view = job_view(enqueue(s, "export", None, 1, params=params))
-    ctx.wake()
+    queue = ctx.queue
+    with ctx.catalog.session() as db:
+        view = job_view(queue.add(db, "export", None, **params))
+    queue.wake()
     return view
 
 
@@ -141,7 +141,8 @@ def dataset_create(
         )
     except ExportError as exc:
         raise Conflict(str(exc)) from exc
-    with ctx.catalog.session() as s:
-        view = job_view(enqueue(s, "dataset", None, 1, params={"name": body.name}))
-    ctx.wake()
+    queue = ctx.queue
+    with ctx.catalog.session() as db:
+        view = job_view(queue.add(db, "dataset", None, name=body.name))
+    queue.wake()
     return view
