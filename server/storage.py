@@ -38,6 +38,11 @@ class DataRoot:
     def exports(self) -> Path:
         return self.root / "exports"
 
+    @property
+    def runs(self) -> Path:
+        """Training runs, one folder each (server.trainers.runs)."""
+        return self.root / "runs"
+
     def session_dir(self, session_id: str) -> Path:
         if not is_session_id(session_id):
             raise StorageError(f"not a valid session id: {session_id!r}")

@@ -1,0 +1,194 @@
+"""Reading the exports a trainer trains on: UMI's replay buffer and the pre-training set.
+
+Both are zarr (format 2) stores, usually a `dataset.zarr.zip` ZipStore, with `data/<key>`
+arrays of N frames and `meta/episode_ends`. The key names are the export's contract
+(docs/training.md); they are constants here so that the reader follows the writer.
+Images are JpegXl chunks of one frame under the codec id UMI registers
+(`imagecodecs_jpegxl`); `register_jpegxl` makes that id readable if nothing else did.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from server.trainers.plugin import DatasetRefused
+
+DATASET_FILE = "dataset.zarr.zip"
+EPISODE_ENDS = "episode_ends"
+RGB = "camera0_rgb"
+LEFT_TACTILE = "camera0_left_tactile"
+RIGHT_TACTILE = "camera0_right_tactile"
+EEF_POS = "robot0_eef_pos"
+EEF_ROT = "robot0_eef_rot_axis_angle"
+GRIPPER_WIDTH = "robot0_gripper_width"
+DEMO_START_POSE = "robot0_demo_start_pose"
+FUTURE_INDEX = "future_index"  # pre-training set: per step, the frame `offset` later
+JPEGXL_CODEC_ID = "imagecodecs_jpegxl"
+
+IMAGE_KEYS = (RGB, LEFT_TACTILE, RIGHT_TACTILE)
+UMI_KEYS = (*IMAGE_KEYS, EEF_POS, EEF_ROT, GRIPPER_WIDTH)
+PRETRAIN_KEYS = (*IMAGE_KEYS, FUTURE_INDEX)
+
+
+def register_jpegxl() -> None:
+    """Make `imagecodecs_jpegxl` decodable (UMI's codec id and parameters)."""
+    import numcodecs
+    from numcodecs.abc import Codec
+
+    try:
+        numcodecs.get_codec({"id": JPEGXL_CODEC_ID})
+        return
+    except (ValueError, TypeError, KeyError):
+        pass
+
+    class JpegXl(Codec):
+        codec_id = JPEGXL_CODEC_ID
+
+        def __init__(self, level=None, effort=None, distance=None, lossless=None,
+                     decodingspeed=None, photometric=None, planar=None, usecontainer=None,
+                     index=None, keeporientation=None, numthreads=None):  # fmt: skip
+            self.level, self.effort, self.distance = level, effort, distance
+            self.lossless, self.decodingspeed = bool(lossless), decodingspeed
+            self.photometric, self.planar, self.usecontainer = photometric, planar, usecontainer
+            self.index, self.keeporientation, self.numthreads = index, keeporientation, numthreads
+
+        def encode(self, buf):
+            import imagecodecs
+
+            return imagecodecs.jpegxl_encode(
+                np.squeeze(np.asarray(buf), axis=0) if np.ndim(buf) == 4 else np.asarray(buf),
+                level=self.level,
+                effort=self.effort,
+                distance=self.distance,
+                lossless=self.lossless,
+                decodingspeed=self.decodingspeed,
+                photometric=self.photometric,
+                planar=self.planar,
+                usecontainer=self.usecontainer,
+                numthreads=self.numthreads,
+            )
+
+        def decode(self, buf, out=None):
+            import imagecodecs
+
+            image = imagecodecs.jpegxl_decode(
+                buf, index=self.index, keeporientation=self.keeporientation,
+                numthreads=self.numthreads,
+            )  # fmt: skip
+            if out is not None:
+                np.copyto(np.asarray(out).reshape(image.shape), image)
+                return out
+            return image
+
+    numcodecs.register_codec(JpegXl)
+
+
+@dataclass
+class Episodes:
+    """Episode boundaries: frame ranges [starts[i], ends[i])."""
+
+    ends: np.ndarray
+
+    @property
+    def starts(self) -> np.ndarray:
+        return np.concatenate([[0], self.ends[:-1]])
+
+    def episode_of(self, frames: np.ndarray) -> np.ndarray:
+        return np.searchsorted(self.ends, frames, side="right")
+
+
+class ReplayBuffer:
+    """An opened export: its `data` arrays (lazy, zarr) and its episodes."""
+
+    def __init__(self, path: Path, required: Iterable[str], format_name: str) -> None:
+        import zarr
+
+        register_jpegxl()
+        required = tuple(required)
+        self.path = resolve_dataset(path)
+        try:
+            self._store = (
+                zarr.ZipStore(str(self.path), mode="r")
+                if self.path.suffix == ".zip"
+                else zarr.DirectoryStore(str(self.path))
+            )
+            root = zarr.open_group(self._store, mode="r")
+            self.data, meta = root["data"], root["meta"]
+            ends = np.asarray(meta[EPISODE_ENDS][:], dtype=np.int64)
+        except (KeyError, OSError, ValueError) as exc:
+            raise DatasetRefused(
+                f"{self.path} is not a {format_name} export (zarr with data/ and "
+                f"meta/{EPISODE_ENDS}): {exc}"
+            ) from exc
+        missing = [k for k in required if k not in self.data]
+        if missing:
+            have = ", ".join(sorted(self.data.array_keys()))
+            raise DatasetRefused(
+                f"{self.path} lacks {', '.join(missing)} (a {format_name} export has them; "
+                f"this one has {have})"
+            )
+        self.n_frames = int(self.data[required[0]].shape[0])
+        if len(ends) == 0 or np.any(np.diff(ends) <= 0) or ends[0] <= 0:
+            raise DatasetRefused(f"{self.path}: meta/{EPISODE_ENDS} is empty or not increasing")
+        if ends[-1] != self.n_frames:
+            raise DatasetRefused(
+                f"{self.path}: episodes end at {ends[-1]} but the data has {self.n_frames} frames"
+            )
+        self.episodes = Episodes(ends)
+        self._memory: dict[str, np.ndarray] = {}
+
+    def preload(self, keys: Iterable[str], budget_bytes: int) -> list[str]:
+        """Decode the image arrays `keys` into memory once, if they fit in `budget_bytes`
+        together; returns the keys held in memory."""
+        keys = list(keys)
+        size = sum(int(np.prod(self.data[k].shape)) * self.data[k].dtype.itemsize for k in keys)
+        if size > budget_bytes:
+            return []
+        for key in keys:
+            self._memory[key] = np.asarray(self.data[key][:])
+        return keys
+
+    def array(self, key: str) -> np.ndarray:
+        """A whole array in memory (low-dimensional data)."""
+        return np.asarray(self.data[key][:])
+
+    def images(self, key: str, frames: np.ndarray | None = None) -> np.ndarray:
+        """Decoded images (N, H, W, 3) uint8 of `frames` (all when None)."""
+        arr = self._memory.get(key, self.data[key])
+        if key in self._memory:
+            return arr if frames is None else arr[np.asarray(frames)]
+        if frames is None:
+            return np.asarray(arr[:])
+        return np.asarray(arr.get_orthogonal_selection((np.asarray(frames),)))
+
+    def close(self) -> None:
+        if hasattr(self._store, "close"):
+            self._store.close()
+
+    def __enter__(self) -> ReplayBuffer:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def resolve_dataset(path: Path) -> Path:
+    """An export folder or the store itself -> the store; a clear error when absent."""
+    path = Path(path)
+    if path.is_dir() and (path / DATASET_FILE).exists():
+        return path / DATASET_FILE
+    if path.exists():
+        return path
+    raise DatasetRefused(f"no dataset at {path}")
+
+
+def open_umi(path: Path) -> ReplayBuffer:
+    return ReplayBuffer(path, UMI_KEYS, "umi")
+
+
+def open_pretrain(path: Path) -> ReplayBuffer:
+    return ReplayBuffer(path, PRETRAIN_KEYS, "pretrain")
