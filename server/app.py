@@ -8,6 +8,7 @@ from contextlib import asynccontextmanager
 from fastapi import FastAPI, Request
 from fastapi.responses import JSONResponse
 
+from server.api import runs as runs_api
 from server.api import sessions as sessions_api
 from server.api import uploads as uploads_api
 from server.catalog import Catalog
@@ -16,7 +17,7 @@ from server.context import ServerContext
 from server.errors import ServiceError
 from server.jobs import EmbeddedExecutor, Executor
 from server.storage import DataRoot
-from server.web import pages, sync_page
+from server.web import pages, runs_page, sync_page
 
 log = logging.getLogger(__name__)
 
@@ -59,6 +60,8 @@ def create_app(settings: ServerSettings | None = None, executor: Executor | None
     app.include_router(pages.router)
     app.mount("/static", pages.static, name="static")
     app.include_router(sync_page.router)
+    app.include_router(runs_api.router)
+    app.include_router(runs_page.router)
 
     @app.get("/healthz", include_in_schema=False)
     def healthz() -> dict[str, str]:

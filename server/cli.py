@@ -1,4 +1,4 @@
-"""`vitamin-server`: serve, import, token, process, sync-video."""
+"""`vitamin-server`: serve, import, token, process, sync-video, train, policy."""
 
 from __future__ import annotations
 
@@ -16,6 +16,8 @@ from server.config import ServerSettings
 app = typer.Typer(help="ViTaMIn processing server", no_args_is_help=True)
 token_app = typer.Typer(help="Bearer tokens", no_args_is_help=True)
 app.add_typer(token_app, name="token")
+policy_app = typer.Typer(help="Trained policies", no_args_is_help=True)
+app.add_typer(policy_app, name="policy")
 err = Console(stderr=True)
 
 
@@ -189,6 +191,34 @@ def _progress() -> Progress:
         console=Console(stderr=True),
         transient=not sys.stderr.isatty(),
     )
+
+
+@app.command(context_settings={"help_option_names": ["-h", "--help"]})
+def train(
+    trainer: str = typer.Argument(..., help="a trainer: command, pretrain, policy, or a plugin"),
+    dataset: str = typer.Option(None, "--dataset", help="an export: its path or its name"),
+    config: Path | None = typer.Option(None, "--config", help="config file (JSON or YAML)"),
+    set_: list[str] = typer.Option([], "--set", help="key=value config override (repeatable)"),
+    show_config: bool = typer.Option(False, "--show-config", help="print the config fields"),
+    data: Path | None = DataOpt,
+) -> None:
+    """Train on an export in this process; outputs under <data root>/runs/<id>/."""
+    from server.trainers.cli import run_train
+
+    run_train(trainer, dataset, config, set_, show_config, _settings(data), _progress, _fail)
+
+
+@policy_app.command("serve")
+def policy_serve(
+    checkpoint: Path = typer.Argument(..., help="a policy run's policy.safetensors"),
+    host: str = typer.Option("127.0.0.1"),
+    port: int = typer.Option(8010),
+    device: str = typer.Option("cpu", help="cpu or cuda"),
+) -> None:
+    """Serve a trained policy over HTTP: POST /act with observations -> action chunk."""
+    from server.trainers.cli import serve_policy
+
+    serve_policy(checkpoint, host, port, device, _fail)
 
 
 if __name__ == "__main__":

@@ -7,6 +7,7 @@ from server.jobs import JobContext, JobError
 JOB_KINDS: dict[str, str] = {
     "ingest": "server.pipeline.ingest:run_job",
     "process": "server.job_kinds:run_process",
+    "train": "server.trainers.runs:run_job",
 }
 
 

@@ -18,6 +18,21 @@ QUADRANTS = 4  # what a tactile image shows: a pressed blob in one of 4 quadrant
 TINTS = np.array([[200, 60, 60], [60, 200, 60], [60, 60, 200], [200, 200, 60]], np.uint8)
 TOP_COLOURS = TINTS
 BOTTOM_COLOURS = np.array([[20, 20, 20], [240, 240, 240], [120, 20, 160], [20, 160, 160]], np.uint8)
+# Encoders and networks small enough to train in seconds on one CPU core (tests, demo).
+TINY_VIT = {"image_size": 32, "patch_size": 8, "width": 32, "layers": 1, "heads": 2,
+            "output_dim": 32}  # fmt: skip
+TINY_POLICY = {
+    "vit": {**TINY_VIT, "patch_size": 16},
+    "frame_hz": 10.0,
+    "down_dims": [32, 64],
+    "step_embed_dim": 32,
+    "batch_size": 32,
+    "inference_steps": 16,
+    "prediction_type": "sample",
+    "learning_rate": 2e-3,
+    "encoder_learning_rate": 2e-3,
+    "log_every": 20,
+}
 DIRECTIONS = np.array([[1, 0, 0], [0, 1, 0], [-1, 0, 0], [0, -1, 0]], np.float32)
 
 
@@ -115,6 +130,7 @@ def umi_set(
     size: int = 32,
     step_m: float = 0.01,
     seed: int = 0,
+    nan_pose_at: int | None = None,
 ) -> Path:
     """A UMI replay buffer whose motion only the tactile images foretell.
 
@@ -122,7 +138,7 @@ def umi_set(
     frames in one of 4 directions of the plane; the tactile images show that direction (a
     press in quadrant d) from the first frame, the GoPro image shows nothing of it. At the
     last still frame the next action chunk is the motion: only the tactile input can say
-    which way.
+    which way. `nan_pose_at`: a frame whose position is NaN (a corrupt export).
     """
     rng = np.random.default_rng(seed)
     frames = hold + move
@@ -147,6 +163,8 @@ def umi_set(
             rgb[i] = np.clip(_tinted(0, size, rng), 0, 255)
             left[i] = tactile_image(d, size, rng)
             right[i] = tactile_image(d, size, rng)
+    if nan_pose_at is not None:
+        pos[nan_pose_at] = np.nan
     ends = np.arange(1, episodes + 1) * frames
     start_pose = np.concatenate([pos, rot], axis=1)[np.repeat(ends - frames, frames)]
     end_pose = np.concatenate([pos, rot], axis=1)[np.repeat(ends - 1, frames)]

@@ -17,7 +17,7 @@ from typing import Literal
 import numpy as np
 import torch
 import torch.nn.functional as F
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 from torch import nn
 
 from server.trainers import dataset as ds
@@ -27,6 +27,7 @@ from server.trainers.torchutil import (
     DeviceName,
     augment,
     check_finite,
+    existing_path,
     load_safetensors,
     pick_device,
     prefixed,
@@ -64,6 +65,8 @@ class PretrainConfig(BaseModel):
     checkpoint_every: int = Field(500, ge=1)
     log_every: int = Field(10, ge=1)
     seed: int = 0
+
+    _weights_exist = field_validator("clip_weights")(existing_path)
 
 
 class VisuoTactileContrast(nn.Module):
@@ -231,7 +234,9 @@ def run(dataset: Path, cfg: PretrainConfig, out: Path, reporter: Reporter) -> st
             opt.step()
             if step % cfg.log_every == 0 or step == total:
                 temperature = float(1 / model.logit_scale.detach().exp())
-                reporter.metrics(step, loss=value, top1=top1(f.detach(), v), temperature=temperature)
+                reporter.metrics(
+                    step, loss=value, top1=top1(f.detach(), v), temperature=temperature
+                )
                 reporter.progress(step / total, f"step {step}/{total} loss {value:.4f}")
             if step % cfg.checkpoint_every == 0:
                 save(out / "checkpoints" / "last.safetensors", model, cfg, step)

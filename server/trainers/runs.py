@@ -87,12 +87,12 @@ def resolve_export(exports_root: Path, dataset: str) -> Path:
     named = Path(exports_root) / dataset
     if "/" not in dataset and named.exists():
         return named
-    raise TrainerError(f"no dataset {dataset!r} (neither a path nor an export under {exports_root})")
+    raise TrainerError(
+        f"no dataset {dataset!r} (neither a path nor an export under {exports_root})"
+    )
 
 
-def create_run(
-    runs_root: Path, trainer: Trainer, dataset: Path, values: dict[str, Any]
-) -> RunInfo:
+def create_run(runs_root: Path, trainer: Trainer, dataset: Path, values: dict[str, Any]) -> RunInfo:
     """Validate the config and the dataset, then make the run folder (state `queued`)."""
     config = trainer.validate_config(values)
     if trainer.check_dataset is not None:

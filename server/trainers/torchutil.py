@@ -26,6 +26,13 @@ class Augment(BaseModel):
     shift: float = Field(0.0, ge=0, le=0.5, description="random translation, share of size")
 
 
+def existing_path(value: Path | None) -> Path | None:
+    """A config's weights path must exist when given (nothing is downloaded)."""
+    if value is not None and not Path(value).expanduser().exists():
+        raise ValueError(f"file not found: {Path(value).expanduser()}")
+    return Path(value).expanduser() if value is not None else None
+
+
 def pick_device(name: DeviceName) -> torch.device:
     if name == "cuda" and not torch.cuda.is_available():
         raise TrainerError("device cuda asked for, but torch sees no CUDA device")
