@@ -7,6 +7,7 @@ the run's log; a non-zero exit fails the run with the status. Cancelling termina
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shlex
 import signal
@@ -87,10 +88,8 @@ def _watch(proc: subprocess.Popen, reporter: Reporter, cancelled, grace_s: float
 
 
 def _signal(proc: subprocess.Popen, sig: int) -> None:
-    try:
+    with contextlib.suppress(ProcessLookupError):
         os.killpg(proc.pid, sig)
-    except ProcessLookupError:
-        pass
 
 
 TRAINER = Trainer(

@@ -284,7 +284,7 @@ def run(dataset: Path, cfg: PolicyConfig, out: Path, reporter: Reporter) -> str:
         groups = [{"params": list(policy.net.parameters()), "lr": cfg.learning_rate}]
         if enc_params:
             groups.append({"params": enc_params, "lr": cfg.encoder_learning_rate})
-        opt = torch.optim.AdamW(groups, weight_decay=cfg.weight_decay)
+        opt = torch.optim.AdamW(groups, weight_decay=cfg.weight_decay, foreach=True)
         loader = ObsLoader(buffer, policy.encoder, cfg, device)
         n = len(w.obs)
         batch = min(cfg.batch_size, n)

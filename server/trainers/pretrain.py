@@ -207,7 +207,9 @@ def run(dataset: Path, cfg: PretrainConfig, out: Path, reporter: Reporter) -> st
         model = build_model(cfg).to(device)
         batches = Batches(buffer, model, cfg, device)
         params = [p for p in model.parameters() if p.requires_grad]
-        opt = torch.optim.AdamW(params, lr=cfg.learning_rate, weight_decay=cfg.weight_decay)
+        opt = torch.optim.AdamW(
+            params, lr=cfg.learning_rate, weight_decay=cfg.weight_decay, foreach=True
+        )
         batch = min(cfg.batch_size, len(current))
         per_epoch = max(1, len(current) // batch)
         total = cfg.max_steps or max(1, round(cfg.epochs * per_epoch))
