@@ -13,6 +13,7 @@ pre-training as the trainer does).
 from __future__ import annotations
 
 import argparse
+import os
 import tempfile
 import time
 from pathlib import Path
@@ -22,7 +23,7 @@ import torch
 from server.trainers import policy as po
 from server.trainers import pretrain as pt
 from server.trainers.runs import RunReporter
-from server.trainers.vit import VisionTransformer, VitConfig
+from server.trainers.vit import VisionTransformer, VitConfig, random_keep
 from synth.datasets import pretrain_set, umi_set
 
 
@@ -63,19 +64,23 @@ def train_rate(trainer, dataset: Path, out: Path, batch: int, steps: int, **valu
     return steady_rate(clock.times, batch)
 
 
-def encoder_limit(device: torch.device, batch: int, passes_fb: int, passes_f: int, amp: bool):
-    """Samples/s of the bare ViT-B/16 passes a sample needs: `passes_fb` forward+backward,
-    `passes_f` forward only."""
+def encoder_limit(
+    device: torch.device, batch: int, passes: list[tuple[bool, float]], amp: bool
+) -> float:
+    """Samples/s of the bare ViT-B/16 passes a sample needs, on tensors in memory: each
+    pass is (with backward, share of patches masked)."""
     vit = VisionTransformer(VitConfig()).to(device)
     x = torch.rand(batch, 3, 224, 224, device=device)
 
     def once() -> None:
         with torch.autocast(device.type, enabled=amp, dtype=torch.bfloat16):
-            for _ in range(passes_fb):
-                vit(x).float().sum().backward()
-            with torch.no_grad():
-                for _ in range(passes_f):
-                    vit(x)
+            for backward, mask in passes:
+                keep = random_keep(batch, vit.n_patches, mask, device) if mask else None
+                if backward:
+                    vit(x, keep).float().sum().backward()
+                else:
+                    with torch.no_grad():
+                        vit(x, keep)
         if device.type == "cuda":
             torch.cuda.synchronize()
 
@@ -90,36 +95,48 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
     ap.add_argument("--batch", type=int, default=None, help="default: 4 on CPU, 64 on CUDA")
     ap.add_argument("--steps", type=int, default=3, help="optimiser steps (first is warm-up)")
+    ap.add_argument("--only", choices=["pretrain", "policy"], default=None)
     args = ap.parse_args(argv if argv is not None else [])
     device = torch.device(args.device)
     batch = args.batch or (64 if device.type == "cuda" else 4)
     name = torch.cuda.get_device_name(0) if device.type == "cuda" else "CPU"
     print(f"device: {name} ({device}); torch {torch.__version__}, {torch.get_num_threads()} "
-          f"threads; batch {batch}, {args.steps} steps")  # fmt: skip
+          f"threads; batch {batch}, {args.steps} steps; load average "
+          f"{os.getloadavg()[0]:.1f}")  # fmt: skip
     amp = device.type == "cuda"
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
         pre, _ = pretrain_set(root / "pre.zarr.zip", episodes=2, frames=max(8, batch), size=224)
         umi = umi_set(root / "umi.zarr.zip", episodes=2, hold=4, move=max(8, batch), size=224)
-        rate = train_rate(pt.TRAINER, pre, root / "pt", batch, args.steps, device=args.device)
-        limit = encoder_limit(device, batch, passes_fb=2, passes_f=2, amp=amp)
-        print(f"pretrain (ViT-B/16 frozen phi_V + trained phi_T, 224x224, mask 0.5): "
-              f"{rate:.2f} samples/s; limit (the 2 phi_T forward+backward and 2 phi_V forward "
-              f"passes alone): {limit:.2f} samples/s; ratio {rate / limit:.2f}")  # fmt: skip
-        cfg = {"device": args.device, "frame_hz": 10.0}
-        rate = train_rate(po.TRAINER, umi, root / "po", batch, args.steps, **cfg)
-        limit = encoder_limit(device, batch, passes_fb=4, passes_f=0, amp=False)
-        # a sample: 2 observation steps x (GoPro + 2 tactile) = 6 encoder passes; the two
-        # fingers share one encoder, so 6 forward+backward passes in all (4 counted twice)
-        limit = limit * 4 / 6
-        print(f"policy (ViT-B/16 image + tactile encoders fine-tuned, obs 2, U-Net 256-512-1024):"
-              f" {rate:.2f} samples/s; limit (6 ViT-B/16 forward+backward passes alone): "
-              f"{limit:.2f} samples/s; ratio {rate / limit:.2f}")  # fmt: skip
-        predictor = po.Predictor(root / "po" / po.POLICY_FILE, device=args.device)
-        latency = inference_latency(predictor, umi)
-        median, worst, calls = latency
-        print(f"policy inference (one chunk of 16 actions, 16 DDIM steps): median "
-              f"{median:.0f} ms, worst {worst:.0f} ms over {calls} calls")  # fmt: skip
+        if args.only in (None, "pretrain"):
+            bench_pretrain(pre, root, device, batch, args.steps, amp)
+        if args.only in (None, "policy"):
+            bench_policy(umi, root, device, batch, args.steps)
+
+
+def bench_pretrain(pre: Path, root: Path, device, batch: int, steps: int, amp: bool) -> None:
+    rate = train_rate(pt.TRAINER, pre, root / "pt", batch, steps, device=device.type)
+    # phi_T on both fingers (forward + backward), phi_V on the masked image and on the
+    # future image (its embedding is cached once per frame: the first epoch pays it)
+    passes = [(True, 0.0), (True, 0.0), (False, 0.5), (False, 0.0)]
+    limit = encoder_limit(device, batch, passes, amp)
+    print(f"pretrain (ViT-B/16 frozen phi_V + trained phi_T, 224x224, mask 0.5): "
+          f"{rate:.2f} samples/s; limit (phi_T x2 forward+backward, phi_V masked + full "
+          f"forward, alone): {limit:.2f} samples/s; ratio {rate / limit:.2f}")  # fmt: skip
+
+
+def bench_policy(umi: Path, root: Path, device, batch: int, steps: int) -> None:
+    cfg = {"device": device.type, "frame_hz": 10.0}
+    rate = train_rate(po.TRAINER, umi, root / "po", batch, steps, **cfg)
+    # 2 observation steps x (GoPro + 2 tactile) = 6 encoder passes with backward
+    limit = encoder_limit(device, batch, [(True, 0.0)] * 6, amp=False)
+    print(f"policy (ViT-B/16 image + tactile encoders fine-tuned, obs 2, U-Net 256-512-1024):"
+          f" {rate:.2f} samples/s; limit (the 6 ViT-B/16 forward+backward passes alone): "
+          f"{limit:.2f} samples/s; ratio {rate / limit:.2f}")  # fmt: skip
+    predictor = po.Predictor(root / "po" / po.POLICY_FILE, device=device.type)
+    median, worst, calls = inference_latency(predictor, umi)
+    print(f"policy inference (one chunk of 16 actions, 16 DDIM steps): median "
+          f"{median:.0f} ms, worst {worst:.0f} ms over {calls} calls")  # fmt: skip
 
 
 def inference_latency(predictor: po.Predictor, umi: Path, calls: int = 5):
