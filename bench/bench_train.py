@@ -20,6 +20,7 @@ from pathlib import Path
 
 import torch
 
+from server.trainers import diffusion as df
 from server.trainers import policy as po
 from server.trainers import pretrain as pt
 from server.trainers.runs import RunReporter
@@ -133,13 +134,13 @@ def bench_policy(umi: Path, root: Path, device, batch: int, steps: int) -> None:
     print(f"policy (ViT-B/16 image + tactile encoders fine-tuned, obs 2, U-Net 256-512-1024):"
           f" {rate:.2f} samples/s; limit (the 6 ViT-B/16 forward+backward passes alone): "
           f"{limit:.2f} samples/s; ratio {rate / limit:.2f}")  # fmt: skip
-    predictor = po.Predictor(root / "po" / po.POLICY_FILE, device=device.type)
+    predictor = df.Predictor(root / "po" / po.POLICY_FILE, device=device.type)
     median, worst, calls = inference_latency(predictor, umi)
     print(f"policy inference (one chunk of 16 actions, 16 DDIM steps): median "
           f"{median:.0f} ms, worst {worst:.0f} ms over {calls} calls")  # fmt: skip
 
 
-def inference_latency(predictor: po.Predictor, umi: Path, calls: int = 5):
+def inference_latency(predictor: df.Predictor, umi: Path, calls: int = 5):
     import numpy as np
 
     from server.trainers import dataset as ds

@@ -105,7 +105,10 @@ class ReplayBuffer:
     """An opened export: its `data` arrays (lazy, zarr) and its episodes."""
 
     def __init__(self, path: Path, required: Iterable[str], format_name: str) -> None:
-        import zarr
+        try:
+            import zarr
+        except ImportError as exc:
+            raise DatasetRefused(f"reading exports needs the train extra (zarr): {exc}") from exc
 
         register_jpegxl()
         required = tuple(required)

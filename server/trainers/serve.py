@@ -14,7 +14,7 @@ import numpy as np
 from fastapi import FastAPI, HTTPException
 from pydantic import BaseModel, Field
 
-from server.trainers.policy import ActionChunk, Predictor
+from server.trainers.diffusion import ActionChunk, Predictor
 
 
 class Observation(BaseModel):

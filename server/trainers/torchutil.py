@@ -6,31 +6,13 @@ from __future__ import annotations
 import json
 import os
 from pathlib import Path
-from typing import Literal
 
 import numpy as np
 import torch
 import torch.nn.functional as F
-from pydantic import BaseModel, Field
 
+from server.trainers.config import Augment, DeviceName
 from server.trainers.plugin import LossNotFinite, TrainerError
-
-DeviceName = Literal["auto", "cpu", "cuda"]
-
-
-class Augment(BaseModel):
-    """Per-sample photometric and geometric jitter of the inputs (not of the targets)."""
-
-    brightness: float = Field(0.1, ge=0, le=1)
-    contrast: float = Field(0.1, ge=0, le=1)
-    shift: float = Field(0.0, ge=0, le=0.5, description="random translation, share of size")
-
-
-def existing_path(value: Path | None) -> Path | None:
-    """A config's weights path must exist when given (nothing is downloaded)."""
-    if value is not None and not Path(value).expanduser().exists():
-        raise ValueError(f"file not found: {Path(value).expanduser()}")
-    return Path(value).expanduser() if value is not None else None
 
 
 def pick_device(name: DeviceName) -> torch.device:

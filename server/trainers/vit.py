@@ -11,26 +11,14 @@ import math
 from pathlib import Path
 
 import torch
-from pydantic import BaseModel, Field
 from torch import nn
 
+from server.trainers.config import VitConfig
 from server.trainers.plugin import TrainerError
 
 CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)
 CLIP_STD = (0.26862954, 0.26130258, 0.27577711)
 WEIGHT_FILES = ("open_clip_model.safetensors", "open_clip_pytorch_model.bin", "model.safetensors")
-
-
-class VitConfig(BaseModel):
-    """A ViT's shape. ViT-B/16 is the default; tests use tiny ones."""
-
-    image_size: int = Field(224, ge=8)
-    patch_size: int = Field(16, ge=2)
-    width: int = Field(768, ge=8)
-    layers: int = Field(12, ge=1)
-    heads: int = Field(12, ge=1)
-    output_dim: int = Field(512, ge=8)
-    quick_gelu: bool = True  # OpenAI's weights; open_clip's LAION ones use GELU
 
 
 class QuickGELU(nn.Module):

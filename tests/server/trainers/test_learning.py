@@ -9,7 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from server.trainers import contrastive as ct
 from server.trainers import dataset as ds
+from server.trainers import diffusion as df
 from server.trainers import policy as po
 from server.trainers import pretrain as pt
 from server.trainers.runs import RunReporter
@@ -50,17 +52,17 @@ def test_pretrain_retrieves_the_future_frame_with_tactile(tmp_path, pretrain_exp
     assert "top-1 retrieval" in message
     steps = _one_frame_per_future(labels, 24)
     with ds.open_pretrain(path) as buffer:
-        with_tactile, _ = pt.load_model(tmp_path / "tactile" / pt.PRETRAIN_MODEL)
-        zeroed, _ = pt.load_model(tmp_path / "zeroed" / pt.PRETRAIN_MODEL)
-        acc = pt.retrieval_top1(with_tactile, buffer, steps, steps + 1)
-        acc_zeroed = pt.retrieval_top1(zeroed, buffer, steps, steps + 1, zero_tactile=True)
+        with_tactile, _ = ct.load_model(tmp_path / "tactile" / pt.PRETRAIN_MODEL)
+        zeroed, _ = ct.load_model(tmp_path / "zeroed" / pt.PRETRAIN_MODEL)
+        acc = ct.retrieval_top1(with_tactile, buffer, steps, steps + 1)
+        acc_zeroed = ct.retrieval_top1(zeroed, buffer, steps, steps + 1, zero_tactile=True)
     chance = 1 / len(steps)
     # without the tactile only the colour is known: at best 1 in 4 right
     assert acc_zeroed <= 0.25 + 1e-6
     assert acc >= 0.5 > 2 * chance, (acc, acc_zeroed)
     assert acc >= acc_zeroed + 0.25
     # the policy loads the tactile encoder it saved
-    (left, right) = pt.load_tactile_encoders(tmp_path / "tactile" / pt.TACTILE_ENCODER)
+    (left, right) = ct.load_tactile_encoders(tmp_path / "tactile" / pt.TACTILE_ENCODER)
     assert left is right and left.cfg.width == TINY_VIT["width"]
 
 
@@ -75,12 +77,12 @@ def policies(tmp_path_factory, umi_export):
 
 def _chunks_at_last_still_frame(checkpoint: Path, dataset: Path):
     """Sampled and demonstrated action chunks where the motion is about to start."""
-    predictor = po.Predictor(checkpoint, seed=1)
+    predictor = df.Predictor(checkpoint, seed=1)
     cfg = predictor.policy.cfg
     with ds.open_umi(dataset) as buffer:
-        w = po.windows(buffer, cfg)
-        mats = po.poses.pose_matrices(buffer.array(ds.EEF_POS), buffer.array(ds.EEF_ROT))
-        _, actions = po.lowdim_and_actions(mats, buffer.array(ds.GRIPPER_WIDTH), w)
+        w = df.windows(buffer, cfg)
+        mats = df.poses.pose_matrices(buffer.array(ds.EEF_POS), buffer.array(ds.EEF_ROT))
+        _, actions = df.lowdim_and_actions(mats, buffer.array(ds.GRIPPER_WIDTH), w)
         t = np.arange(EPISODES) * FRAMES + HOLD - 1
         obs = w.obs[t]
         images = [buffer.images(k, obs.reshape(-1)).reshape(*obs.shape, 32, 32, 3)

@@ -53,6 +53,14 @@ def test_a_cancelled_run_keeps_its_last_checkpoint(tmp_path, umi_export):
             assert 'id="plot-loss"' in page.text and "<svg" in page.text
             listing = c.get("/runs")
             assert run["id"] in listing.text and "umi-demo" in listing.text
+            assert "obs_horizon" in listing.text  # the form shows each config's defaults
+            bad_form = c.post("/runs", data={"trainer": "policy", "dataset": "umi-demo",
+                                             "config": "{not json"})  # fmt: skip
+            assert bad_form.status_code == 422 and 'id="run-error"' in bad_form.text
+            listed = c.get("/api/v1/trainers").json()
+            names = {t["name"]: t for t in listed["trainers"]}
+            assert {"command", "pretrain", "policy"} <= set(names)
+            assert "mask_ratio" in names["pretrain"]["config_schema"]["properties"]
     finally:
         srv.proc.stop()
 
