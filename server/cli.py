@@ -202,7 +202,10 @@ def train(
     show_config: bool = typer.Option(False, "--show-config", help="print the config fields"),
     data: Path | None = DataOpt,
 ) -> None:
-    """Train on an export in this process; outputs under <data root>/runs/<id>/."""
+    """Train on an export in this process; outputs under <data root>/runs/<id>/.
+
+    A trainer's config fields, defaults and limits: `train TRAINER --show-config`.
+    """
     from server.trainers.cli import run_train
 
     run_train(trainer, dataset, config, set_, show_config, _settings(data), _progress, _fail)

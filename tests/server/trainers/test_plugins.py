@@ -154,3 +154,39 @@ def test_the_command_trainer_streams_output_and_keeps_the_exit_status(tmp_path, 
     ok = f"{sys.executable} -c \"print('fine')\""
     result = _train(tmp_path, "command", "--dataset", str(umi_export), "--set", f"command={ok}")
     assert result.exit_code == 0 and "status 0" in result.text
+
+
+def _open_clip_visual_keys(layers: int) -> list[str]:
+    """The vision tower's parameter names in open_clip / OpenAI CLIP checkpoints."""
+    keys = ["class_embedding", "positional_embedding", "proj", "conv1.weight"]
+    keys += [f"{n}.{p}" for n in ("ln_pre", "ln_post") for p in ("weight", "bias")]
+    for i in range(layers):
+        block = f"transformer.resblocks.{i}"
+        keys += [f"{block}.attn.in_proj_weight", f"{block}.attn.in_proj_bias"]
+        for name in ("ln_1", "ln_2", "attn.out_proj", "mlp.c_fc", "mlp.c_proj"):
+            keys += [f"{block}.{name}.weight", f"{block}.{name}.bias"]
+    return keys
+
+
+def test_clip_weights_in_open_clip_layout_load_from_a_local_file(tmp_path):
+    import torch
+    from safetensors.torch import save_file
+
+    from server.trainers.config import VitConfig
+    from server.trainers.vit import VisionTransformer, load_clip_vit
+
+    source = VisionTransformer(VitConfig(image_size=32, patch_size=8, width=64, layers=2,
+                                         heads=1, output_dim=24))  # fmt: skip
+    state = source.state_dict()
+    assert sorted(state) == sorted(_open_clip_visual_keys(2))
+    checkpoint = {f"visual.{k}": v for k, v in state.items()}
+    checkpoint["logit_scale"] = torch.tensor(4.6)  # the text tower's keys are ignored
+    checkpoint["transformer.resblocks.0.ln_1.weight"] = torch.ones(8)
+    folder = tmp_path / "ViT-tiny"
+    folder.mkdir()
+    save_file(checkpoint, str(folder / "open_clip_model.safetensors"))
+    loaded = load_clip_vit(folder)
+    assert (loaded.cfg.image_size, loaded.cfg.patch_size, loaded.cfg.width) == (32, 8, 64)
+    assert (loaded.cfg.layers, loaded.cfg.output_dim) == (2, 24)
+    x = torch.rand(2, 3, 32, 32)
+    assert torch.allclose(loaded(x), source(x), atol=1e-6)
