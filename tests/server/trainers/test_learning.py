@@ -66,13 +66,22 @@ def test_pretrain_retrieves_the_future_frame_with_tactile(tmp_path, pretrain_exp
     assert left is right and left.cfg.width == TINY_VIT["width"]
 
 
+POLICY_CONFIG = dict(**TINY_POLICY, max_steps=600, device="cpu")
+
+
+# Two fixtures, so that each test's setup trains at most one policy (pytest-timeout).
 @pytest.fixture(scope="module")
-def policies(tmp_path_factory, umi_export):
-    root = tmp_path_factory.mktemp("policies")
-    common = dict(**TINY_POLICY, max_steps=600, device="cpu")
-    _train(po.TRAINER, umi_export, root / "tactile", **common)
-    _train(po.TRAINER, umi_export, root / "zeroed", **common, zero_tactile=True)
-    return root
+def tactile_policy(tmp_path_factory, umi_export) -> Path:
+    out = tmp_path_factory.mktemp("policy") / "tactile"
+    _train(po.TRAINER, umi_export, out, **POLICY_CONFIG)
+    return out / po.POLICY_FILE
+
+
+@pytest.fixture(scope="module")
+def zeroed_policy(tmp_path_factory, umi_export) -> Path:
+    out = tmp_path_factory.mktemp("policy") / "zeroed"
+    _train(po.TRAINER, umi_export, out, **POLICY_CONFIG, zero_tactile=True)
+    return out / po.POLICY_FILE
 
 
 def _chunks_at_last_still_frame(checkpoint: Path, dataset: Path):
@@ -93,10 +102,8 @@ def _chunks_at_last_still_frame(checkpoint: Path, dataset: Path):
     return sampled, actions[t], actions.mean(axis=0)
 
 
-def test_policy_follows_the_demonstrations_far_better_than_the_mean(policies, umi_export):
-    sampled, demo, mean = _chunks_at_last_still_frame(
-        policies / "tactile" / po.POLICY_FILE, umi_export
-    )
+def test_policy_follows_the_demonstrations_far_better_than_the_mean(tactile_policy, umi_export):
+    sampled, demo, mean = _chunks_at_last_still_frame(tactile_policy, umi_export)
     err = np.abs(sampled[..., :3] - demo[..., :3]).mean()
     err_mean = np.abs(mean[None, :, :3] - demo[..., :3]).mean()
     assert err < 0.5 * err_mean, (err, err_mean)
@@ -104,15 +111,15 @@ def test_policy_follows_the_demonstrations_far_better_than_the_mean(policies, um
     assert np.abs(sampled[..., 3:] - demo[..., 3:]).mean() < 0.05
 
 
-def test_policy_needs_the_tactile_input(policies, umi_export):
+def test_policy_needs_the_tactile_input(tactile_policy, zeroed_policy, umi_export):
     errors = {}
-    for name in ("tactile", "zeroed"):
-        sampled, demo, _ = _chunks_at_last_still_frame(policies / name / po.POLICY_FILE, umi_export)
+    for name, checkpoint in (("tactile", tactile_policy), ("zeroed", zeroed_policy)):
+        sampled, demo, _ = _chunks_at_last_still_frame(checkpoint, umi_export)
         errors[name] = np.abs(sampled[..., :3] - demo[..., :3]).mean()
     assert errors["tactile"] < 0.5 * errors["zeroed"], errors
 
 
-def test_policy_serve_answers_with_an_action_chunk_and_timestamps(policies, umi_export):
+def test_policy_serve_answers_with_an_action_chunk_and_timestamps(tactile_policy, umi_export):
     import base64
     import subprocess
     import sys
@@ -122,7 +129,7 @@ def test_policy_serve_answers_with_an_action_chunk_and_timestamps(policies, umi_
 
     from synth.live import free_port
 
-    checkpoint = policies / "tactile" / po.POLICY_FILE
+    checkpoint = tactile_policy
     port = free_port()
     cmd = [sys.executable, "-m", "server.cli", "policy", "serve", str(checkpoint),
            "--port", str(port)]  # fmt: skip

@@ -32,7 +32,7 @@ def test_a_cancelled_run_keeps_its_last_checkpoint(tmp_path, umi_export):
                                                "config": {"obs_horizon": 0}})  # fmt: skip
             assert bad.status_code == 422 and "obs_horizon" in bad.json()["detail"]
             metrics_url = f"/api/v1/runs/{run['id']}/metrics"
-            srv.wait_for(lambda: c.get(metrics_url).json(), 240, "a metric row")
+            srv.wait_for(lambda: len(c.get(metrics_url).json()) >= 2, 240, "2 metric rows")
             assert c.post(f"/api/v1/runs/{run['id']}/cancel").status_code == 202
 
             def ended():
@@ -44,7 +44,7 @@ def test_a_cancelled_run_keeps_its_last_checkpoint(tmp_path, umi_export):
             assert "checkpoints/last.safetensors" in view["artifacts"]
             _, meta = load_safetensors(Path(srv.data_root / "runs" / run["id"] / "checkpoints"
                                             / "last.safetensors"))  # fmt: skip
-            assert meta["step"] >= 5
+            assert meta["step"] >= 10
             job = c.get(f"/api/v1/jobs/{run['job_id']}").json()
             assert job["state"] == "done" and "cancelled" in job["message"]
             c.cookies.set("vitamin_token", srv.user_token)
