@@ -96,7 +96,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
     ap.add_argument("--batch", type=int, default=None, help="default: 4 on CPU, 64 on CUDA")
     ap.add_argument("--steps", type=int, default=3, help="optimiser steps (first is warm-up)")
-    ap.add_argument("--only", choices=["pretrain", "policy"], default=None)
+    ap.add_argument("--only", choices=["pretrain", "policy", "latency"], default=None)
     args = ap.parse_args(argv if argv is not None else [])
     device = torch.device(args.device)
     batch = args.batch or (64 if device.type == "cuda" else 4)
@@ -113,6 +113,11 @@ def main(argv: list[str] | None = None) -> None:
             bench_pretrain(pre, root, device, batch, args.steps, amp)
         if args.only in (None, "policy"):
             bench_policy(umi, root, device, batch, args.steps)
+        if args.only == "latency":  # an untrained policy of the paper's size: same arithmetic
+            checkpoint = root / "untrained.safetensors"
+            cfg = po.PolicyConfig(device=device.type, frame_hz=10.0)
+            df.save(checkpoint, df.DiffusionPolicy(cfg, df.build_encoder(cfg)), 0)
+            print_latency(df.Predictor(checkpoint, device=device.type), umi)
 
 
 def bench_pretrain(pre: Path, root: Path, device, batch: int, steps: int, amp: bool) -> None:
@@ -134,7 +139,10 @@ def bench_policy(umi: Path, root: Path, device, batch: int, steps: int) -> None:
     print(f"policy (ViT-B/16 image + tactile encoders fine-tuned, obs 2, U-Net 256-512-1024):"
           f" {rate:.2f} samples/s; limit (the 6 ViT-B/16 forward+backward passes alone): "
           f"{limit:.2f} samples/s; ratio {rate / limit:.2f}")  # fmt: skip
-    predictor = df.Predictor(root / "po" / po.POLICY_FILE, device=device.type)
+    print_latency(df.Predictor(root / "po" / po.POLICY_FILE, device=device.type), umi)
+
+
+def print_latency(predictor: df.Predictor, umi: Path) -> None:
     median, worst, calls = inference_latency(predictor, umi)
     print(f"policy inference (one chunk of 16 actions, 16 DDIM steps): median "
           f"{median:.0f} ms, worst {worst:.0f} ms over {calls} calls")  # fmt: skip
