@@ -157,7 +157,7 @@ def test_policy_serve_answers_with_an_action_chunk_and_timestamps(tactile_policy
                 }
                 for k, i in enumerate(frames)
             ]
-            moved = pos[HOLD - 1 + 15] - pos[HOLD - 1]
+            moved = pos[FRAMES - 1] - pos[HOLD - 1]  # the chunk ends with the episode
         r = httpx.post(f"{url}/act", json={"observations": observations}, timeout=60)
         assert r.status_code == 200, r.text
         chunk = r.json()
@@ -165,7 +165,7 @@ def test_policy_serve_answers_with_an_action_chunk_and_timestamps(tactile_policy
         assert np.allclose(np.diff(chunk["timestamps"]), 0.1)
         assert chunk["timestamps"][0] == pytest.approx(100.1)
         predicted = np.array(chunk["eef_pos"][-1]) - pos[HOLD - 1]
-        # absolute targets: it moves the demonstrated way, 15 steps of 1 cm
+        # absolute targets: it moves the demonstrated way, 12 steps of 1 cm
         assert np.linalg.norm(predicted - moved) < 0.5 * np.linalg.norm(moved)
         bad = httpx.post(f"{url}/act", json={"observations": [{**observations[0],
                          "camera0_rgb": "not jpeg"}]}, timeout=60)  # fmt: skip
