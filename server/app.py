@@ -9,6 +9,7 @@ from fastapi import FastAPI, Request
 from fastapi.responses import JSONResponse
 
 from server.api import exports as exports_api
+from server.api import runs as runs_api
 from server.api import sessions as sessions_api
 from server.api import uploads as uploads_api
 from server.catalog import Catalog
@@ -19,7 +20,7 @@ from server.job_kinds import JOB_KINDS
 from server.jobs import EmbeddedExecutor, Executor
 from server.sessions import release_unfinished_checks
 from server.storage import DataRoot
-from server.web import exports_page, pages, sync_page
+from server.web import exports_page, pages, runs_page, sync_page
 
 log = logging.getLogger(__name__)
 
@@ -65,6 +66,8 @@ def create_app(settings: ServerSettings | None = None, executor: Executor | None
     app.mount("/static", pages.static, name="static")
     app.include_router(sync_page.router)
     app.include_router(exports_page.router)
+    app.include_router(runs_api.router)
+    app.include_router(runs_page.router)
 
     @app.get("/healthz", include_in_schema=False)
     def healthz() -> dict[str, str]:

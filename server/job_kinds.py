@@ -17,6 +17,7 @@ JOB_KINDS: KindTable = {
     "dataset": JobKind(
         "server.exports.jobs:run_dataset_job", follows="process"
     ),  # grow named datasets
+    "train": "server.trainers.runs:run_job",
 }
 
 
