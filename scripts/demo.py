@@ -61,6 +61,7 @@ OUT = REPO / "demo-output"
 GOPRO_LEAD_NS = 2_500_000_000
 GOPRO_DRIFT_PPM = 40.0
 GOPRO_SIZE = (960, 720)
+GOPRO_FPS = 59.94
 SYNC_PHASE_S = 6.0  # the README asks for 10 s; 6 s keeps the demo short and meets the goal
 GRIPPER_CONFIG = OUT / "server" / "config" / "gripper"
 SLAM_VOCAB = OUT / "server" / "config" / "slam" / "ORBvoc.txt"
@@ -79,7 +80,8 @@ def main() -> int:
         wait_for_processing(console, demo, session)
     finally:
         demo.server.stop()
-    export_datasets(console, session.manifest.session_id)
+    exports = export_datasets(console, session.manifest.session_id)
+    train_briefly(console, exports)
     return 0
 
 
@@ -181,6 +183,7 @@ def render_gopro(console: Console, session: SyntheticSession) -> Path:
         session_stop_ns=stop_ns + 500_000_000,
         drift_ppm=GOPRO_DRIFT_PPM,
         size=GOPRO_SIZE,
+        fps=GOPRO_FPS,
         scene=room_scene(fisheye, start_ns, SCENE_PATH, fingers),
     )
     console.print(
@@ -252,6 +255,24 @@ def export_datasets(console: Console, sid: str) -> dict[str, Path]:
             f"\n           train: {FORMATS[name].train_hint}"
         )
     return written
+
+
+def train_briefly(console: Console, exports: dict[str, Path]) -> None:
+    """A short tactile pre-training and a policy that starts from it (docs/training.md)."""
+    from synth.train_demo import train_on_exports
+
+    console.rule("[bold]6. Train[/bold] (tiny encoders, 150 steps each, CPU)")
+    if "pretrain" not in exports or "umi" not in exports:
+        console.print("  skipped: the pre-training and UMI exports are both needed")
+        return
+    t0 = time.monotonic()
+    for line in train_on_exports(
+        OUT / "server", exports["pretrain"], exports["umi"], frame_hz=GOPRO_FPS
+    ):
+        console.print(f"  {line}")
+    console.print(
+        f"  ({time.monotonic() - t0:.0f} s; with CLIP ViT-B/16 weights: README, Training)"
+    )
 
 
 def compare_with_truth(console: Console, session: SyntheticSession, sync) -> GoproClock:
