@@ -44,13 +44,12 @@ def write_replay_buffer(
     lossless: bool = True,
 ) -> Path:
     """Write `arrays` (images: (N, H, W, 3) uint8) as a `dataset.zarr.zip`."""
-    import numcodecs
     import zarr
 
+    from server.exports.jpegxl import JpegXl
+
     ds.register_jpegxl()
-    codec = numcodecs.get_codec(
-        {"id": ds.JPEGXL_CODEC_ID, "level": jpegxl_level, "lossless": lossless, "effort": 1}
-    )
+    codec = JpegXl(level=jpegxl_level, lossless=lossless, effort=1)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     store = zarr.ZipStore(str(path), mode="w")

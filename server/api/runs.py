@@ -113,7 +113,7 @@ def start_run(ctx: ServerContext, body: RunRequest) -> RunView:
         info = runs.start_run_job(ctx.catalog, ctx.root.runs, body.trainer, dataset, body.config)
     except TrainerError as exc:
         raise Unprocessable(str(exc)) from exc
-    ctx.wake()
+    ctx.queue.wake()
     return run_view(runs.run_dir(ctx.root.runs, info.id), with_details=True)
 
 

@@ -10,6 +10,7 @@ Images are JpegXl chunks of one frame under the codec id UMI registers
 from __future__ import annotations
 
 from collections.abc import Iterable
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -39,6 +40,7 @@ def register_jpegxl() -> None:
     register()
 
 
+@dataclass
 class Episodes:
     """Episode boundaries: frame ranges [starts[i], ends[i])."""
 
