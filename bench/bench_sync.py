@@ -33,6 +33,23 @@ from synth.gopro_session import (
 )
 
 DURATIONS_S = (60, 120, 240, 300, 600, 900, 1200, 1500, 1800, 1800)
+HARD_DURATIONS_S = (40, 60, 120, 300)
+DITHER_FPS = 29.5  # the recorder's sync-camera rate during sync phases (a detuned 30 fps)
+
+
+def hard_fields(seed: int, **overrides) -> dict:
+    """The card's conditions (issue 12): a 30 fps sync camera with a 10 ms exposure, a
+    59.94-60.02 Hz display drawing each change at its next refresh after ~1.5 ms of timer
+    jitter, a GoPro whose exposure the aligner is not told, 6 s phases."""
+    rng = np.random.default_rng(seed)
+    fields = {
+        "pi_fps": 30.0,
+        "pi_exposure_us": 10_000,
+        "display_hz": float(rng.uniform(59.94, 60.02)),
+        "display_jitter_s": 0.0015,
+        "gopro_shutter_tagged": False,
+    }
+    return fields | overrides
 
 
 def session_error_ms(root: Path, spec: SessionSpec) -> tuple[float, dict]:
@@ -56,12 +73,14 @@ def accuracy(
     end_phase: bool = True,
     label: str = "",
     durations: tuple[int, ...] = DURATIONS_S,
+    hard: bool = False,
     **spec_fields,
 ) -> list[float]:
     rng = np.random.default_rng(2026)
     errors = []
     with tempfile.TemporaryDirectory() as tmp:
         for k in range(seeds):
+            fields = hard_fields(100 + k, **spec_fields) if hard else spec_fields
             spec = SessionSpec(
                 seed=100 + k,
                 duration_s=float(durations[k % len(durations)]),
@@ -72,7 +91,7 @@ def accuracy(
                 pi_size=(640, 480),
                 tactile=False,
                 dense_only_in_phases=True,
-                **spec_fields,
+                **fields,
             )
             try:
                 e, info = session_error_ms(Path(tmp) / str(k), spec)
@@ -139,6 +158,18 @@ def throughput(seconds: float) -> None:
         print(f"  ratio: {f / d:.2f} of decode speed (goal >= 0.7)")
 
 
+def hard_table(seeds: int, dither_fps: float | None) -> None:
+    """The card's conditions, without and with the sync camera detuned in sync phases."""
+    rates = (None, DITHER_FPS) if dither_fps is None else (dither_fps,)
+    for fps in rates:
+        what = "30 fps throughout" if fps is None else f"{fps:g} fps in sync phases"
+        print(f"accuracy, card's conditions (30 fps / ~60 Hz, 6 s phases), sync camera {what}:")
+        errors = accuracy(
+            6.0, seeds, durations=HARD_DURATIONS_S, hard=True, label="card ", pi_sync_fps=fps
+        )
+        summarize(f"card's conditions, {what}", errors)
+
+
 def summarize(name: str, errors: list[float]) -> None:
     finite = [e for e in errors if np.isfinite(e)]
     refused = len(errors) - len(finite)
@@ -153,6 +184,16 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--quick", action="store_true", help="shorter phases and clip (~2 min)")
     ap.add_argument("--skip-throughput", action="store_true")
     ap.add_argument("--skip-accuracy", action="store_true")
+    ap.add_argument("--skip-easy", action="store_true", help="only the card's-conditions table")
+    ap.add_argument(
+        "--hard-seeds", type=int, default=4, help="sessions of 40 s to 5 min at the card's rates"
+    )
+    ap.add_argument(
+        "--dither-fps",
+        type=float,
+        default=None,
+        help="only this sync-camera rate during sync phases in the card's-conditions table",
+    )
     ap.add_argument(
         "--refresh",
         action="store_true",
@@ -161,6 +202,8 @@ def main(argv: list[str] | None = None) -> None:
     args = ap.parse_args(argv if argv is not None else [])
     t0 = time.perf_counter()
     if not args.skip_accuracy:
+        hard_table(args.hard_seeds, args.dither_fps)
+    if not args.skip_accuracy and not args.skip_easy:
         phase = 10.0 if args.quick else 15.0
         print(f"accuracy, start + end sync phases of {phase:.0f} s:")
         summarize(f"start+end phases {phase:.0f} s", accuracy(phase, 10))

@@ -149,9 +149,10 @@ class GoproClock:
         return self.offset_ns + round(self.scale * gopro_s * 1e9)
 
 
-def _open_writer(path: Path, size: tuple[int, int], rate: Fraction, shutter_s: float):
+def _open_writer(path: Path, size: tuple[int, int], rate: Fraction, shutter_s: float | None):
     container = av.open(str(path), mode="w", format="mp4")
-    container.metadata["comment"] = f"vitamin synthetic GoPro {SHUTTER_TAG}{shutter_s:.9f}"
+    tag = "" if shutter_s is None else f" {SHUTTER_TAG}{shutter_s:.9f}"
+    container.metadata["comment"] = f"vitamin synthetic GoPro{tag}"
     stream = container.add_stream("libx264", rate=rate)
     cc = stream.codec_context  # (PyAV 19 deprecates these on the stream)
     cc.width, cc.height = size
@@ -173,11 +174,13 @@ def write_gopro_chapters(
     out_dir: Path,
     size: tuple[int, int],
     fps: float,
-    shutter_s: float,
+    shutter_s: float | None,
     recording: int = 1,
     chapter_frames: int | None = None,
 ) -> list[Path]:
-    """Encode (frame index, grey image) pairs as GoPro chapters GX01nnnn.MP4, GX02nnnn.MP4..."""
+    """Encode (frame index, grey image) pairs as GoPro chapters GX01nnnn.MP4, GX02nnnn.MP4...
+
+    `shutter_s` is written as a comment tag (None: no tag, the exposure is unknown)."""
     rate = video_rate(fps)
     paths: list[Path] = []
     container = stream = None
@@ -284,6 +287,9 @@ class SessionSpec:
     dense_only_in_phases: bool = False
     dwell_ms: tuple[float, float] = (80.0, 160.0)
     display_hz: float | None = None  # changes drawn at this refresh rate (None: exactly on time)
+    display_jitter_s: float = 0.0  # sd of the page's timer before the refresh picks a change up
+    gopro_shutter_tagged: bool = True  # False: no shutter tag, the aligner must not know it
+    pi_sync_fps: float | None = None  # the sync camera's rate during sync phases (dithering)
     episodes: tuple[tuple[float, float], ...] = ()  # (start, stop) seconds after start
 
 
@@ -309,22 +315,42 @@ class RefreshedScreen:
     screen: SyncScreen
     refresh_hz: float
     phase_ns: int = 0
+    jitter_s: float = 0.0  # sd of the timer's lateness (half-normal) before the refresh
+    seed: int = 0
 
     @property
     def period_ns(self) -> float:
         return 1e9 / self.refresh_hz
+
+    @property
+    def windows(self):
+        return self.screen.windows
 
     def _refresh(self, t_ns: int, up: bool) -> int:
         k = (t_ns - self.phase_ns) / self.period_ns  # refreshes fall on whole ns, so round k
         k = math.ceil(k - 1e-6) if up else math.floor(k + 1e-6)
         return self.phase_ns + round(k * self.period_ns)
 
+    def _late_ns(self, t_ns: int) -> int:
+        """The timer's lateness for the change scheduled at `t_ns` (a function of t_ns)."""
+        if not self.jitter_s:
+            return 0
+        rng = random.Random(t_ns * 1_000_003 + self.seed)
+        return round(abs(rng.gauss(0, self.jitter_s)) * 1e9)
+
+    def _shown_at(self, t_ns: int) -> int:
+        return self._refresh(t_ns + self._late_ns(t_ns), up=True)
+
     def marker_at(self, t_ns: int) -> int | None:
-        return self.screen.marker_at(self._refresh(t_ns, up=False))
+        window = self.period_ns + 6 * self.jitter_s * 1e9
+        early = self.screen.changes_between(t_ns - round(window) - 1, t_ns + 1)
+        late = [t for t, _ in early if self._shown_at(t) > t_ns]
+        return self.screen.marker_at(min(late) - 1 if late else t_ns)
 
     def changes_between(self, t0_ns: int, t1_ns: int) -> list[tuple[int, int]]:
-        early = self.screen.changes_between(t0_ns - round(self.period_ns) - 1, t1_ns)
-        shown = [(self._refresh(t, up=True), m) for t, m in early]
+        window = self.period_ns + 6 * self.jitter_s * 1e9
+        early = self.screen.changes_between(t0_ns - round(window) - 1, t1_ns)
+        shown = [(self._shown_at(t), m) for t, m in early]
         return [(t, m) for t, m in shown if t0_ns <= t < t1_ns]
 
 
@@ -342,16 +368,23 @@ def _phase_spans(screen: SyncScreen, margin_ns: int = 300_000_000) -> list[tuple
     return [(s - margin_ns, s + sch.end_ns + margin_ns) for s, sch in screen.windows]
 
 
-def _pi_times(spec: SessionSpec, start_ns: int, rng: random.Random) -> list[tuple[int, int]]:
-    """(true exposure start, logged timestamp) of the sync camera's frames."""
-    period = 1e9 / spec.pi_fps
-    phase = rng.uniform(0, period)
+def _pi_times(
+    spec: SessionSpec, start_ns: int, rng: random.Random, phases: list[tuple[int, int]]
+) -> list[tuple[int, int]]:
+    """(true exposure start, logged timestamp) of the sync camera's frames.
+
+    With `spec.pi_sync_fps` the camera runs at that rate inside the sync `phases` (the
+    recorder detuning its frame duration so that refresh-locked changes sweep its frames).
+    """
+    t = start_ns + rng.uniform(0, 1e9 / spec.pi_fps)
+    stop = start_ns + spec.duration_s * 1e9
     out = []
-    for k in range(int(spec.duration_s * spec.pi_fps)):
-        if rng.random() < spec.pi_drop_rate:
-            continue
-        t = start_ns + round(phase + k * period)
-        out.append((t, t + round(rng.gauss(0, spec.pi_jitter_s * 1e9))))
+    while t < stop:
+        if rng.random() >= spec.pi_drop_rate:
+            k = round(t)
+            out.append((k, k + round(rng.gauss(0, spec.pi_jitter_s * 1e9))))
+        in_phase = spec.pi_sync_fps and any(a <= t < b for a, b in phases)
+        t += 1e9 / (spec.pi_sync_fps if in_phase else spec.pi_fps)
     return out
 
 
@@ -373,7 +406,7 @@ def _write_mcap(
         [(a, i, "start") for i, (a, _) in enumerate(episodes)]
         + [(b, i, "stop") for i, (_, b) in enumerate(episodes)]
     )
-    for true_ns, log_ns in _pi_times(spec, start_ns, rng):
+    for true_ns, log_ns in _pi_times(spec, start_ns, rng, _phase_spans(screen)):
         while events and events[0][0] <= log_ns:
             t, i, ev = events.pop(0)
             writer.write_episode_event(i, ev, t)
@@ -416,7 +449,9 @@ def generate_session(root: Path, spec: SessionSpec) -> SyntheticSession:
     shown = screen
     if spec.display_hz:
         phase = random.Random(spec.seed).randrange(round(1e9 / spec.display_hz))
-        shown = RefreshedScreen(screen, spec.display_hz, start_ns + phase)
+        shown = RefreshedScreen(
+            screen, spec.display_hz, start_ns + phase, spec.display_jitter_s, spec.seed
+        )
     counts = _write_mcap(seg, spec, shown, start_ns, spans, episodes)
     clock = GoproClock(start_ns + round(spec.gopro_delay_s * 1e9), spec.drift_ppm)
     n = int((spec.duration_s - spec.gopro_delay_s) * float(video_rate(spec.gopro_fps)))
@@ -435,7 +470,7 @@ def generate_session(root: Path, spec: SessionSpec) -> SyntheticSession:
         raw / "gopro",
         spec.gopro_size,
         spec.gopro_fps,
-        spec.gopro_exposure_s,
+        spec.gopro_exposure_s if spec.gopro_shutter_tagged else None,
         recording=1 + spec.seed % 9000,
         chapter_frames=spec.chapter_frames,
     )
