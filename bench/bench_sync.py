@@ -63,6 +63,7 @@ def session_error_ms(root: Path, spec: SessionSpec) -> tuple[float, dict]:
         "drift_est": result.drift_ppm,
         "sd_ms": result.uncertainty_ms,
         "width_ms": result.feasible_width_ms,
+        "gp_exposure_ms": result.gopro.exposure_s * 1e3,
     }
     return float(np.abs(err).max()), info
 
@@ -104,7 +105,8 @@ def accuracy(
                 f"  {label}seed {spec.seed} {spec.duration_s / 60:4.0f} min drift "
                 f"{info['drift_true']:+6.1f} ppm (est {info['drift_est']:+6.1f}): "
                 f"{info['matches']} matches, max error {e:.3f} ms "
-                f"(reported sd {info['sd_ms']:.2f} ms, feasible width {info['width_ms']:.1f} ms)",
+                f"(reported sd {info['sd_ms']:.2f} ms, feasible width {info['width_ms']:.1f} ms, "
+                f"GoPro exposure {info['gp_exposure_ms']:.2f} ms)",
                 flush=True,
             )
     return errors

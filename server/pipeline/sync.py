@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 from pydantic import BaseModel, Field
 
-from server.pipeline import sync_fit
+from server.pipeline import sync_exposure, sync_fit
 from server.pipeline.derived import SYNC_JSON, derived_dir, save_model
 from server.pipeline.imu import gopro_shutter_s
 from server.pipeline.stage import Stage, StageContext, StageRefused
@@ -197,8 +197,16 @@ def align(
     ref_ns = int(pi_frames.times[0])
     pi_s = (pi_frames.times - ref_ns).astype(np.float64) * 1e-9
     pi = sync_fit.extract_changes(pi_s, pi_frames.ids, pi_exposure[:2])
+    if pi_frames.thumbs is not None and pi_exposure[0] == pi_exposure[1]:
+        blends = sync_exposure.blend_changes(FrameIds(pi_s, pi_frames.ids, pi_frames.thumbs))
+        pi = blends.at(pi_exposure[0])
     gp = sync_fit.extract_changes(gp_frames.times, gp_frames.ids, gp_exposure[:2])
     _require_phase(pi_frames, gp_frames, pi, gp)
+    if gp_frames.thumbs is not None:
+        if gp_exposure[0] != gp_exposure[1] and len(gp_frames.times) > 2:
+            period = float(np.median(np.diff(gp_frames.times)))  # the clip may have gaps
+            gp_exposure = (0.0, min(gp_exposure[1], period), gp_exposure[2])
+        gp, gp_exposure = _blend_brackets(pi, gp_frames, gp_exposure)
     matches, n_seen = _robust_matches(pi, gp)
     estimate_scale = _spans_drift(matches)
     try:
@@ -230,6 +238,26 @@ def align(
     )
 
 
+def _blend_brackets(
+    pi: Changes, gp_frames: FrameIds, exposure: Exposure
+) -> tuple[Changes, Exposure]:
+    """The GoPro's changes bracketed by its blends (see `sync_exposure`), at its exposure,
+    or, when that is unknown, at the exposure the blends say."""
+    blends = sync_exposure.blend_changes(gp_frames)
+    if exposure[0] == exposure[1]:
+        return blends.at(exposure[0]), exposure
+    longest_s = exposure[1]
+    guess = blends.at(longest_s / 2)
+    matches, _ = _robust_matches(pi, guess)
+    try:
+        first = sync_fit.fit_intervals(matches, _spans_drift(matches), JITTER_TOL_S)
+        ip, ig = sync_exposure.matched(pi, guess, matches.take(first.inliers))
+        e = sync_exposure.estimate_exposure(pi, ip, blends, ig, longest_s)
+    except (FitError, ValueError) as exc:
+        raise SyncError(f"the GoPro's exposure could not be estimated: {exc}") from exc
+    return blends.at(e), (e, e, f"estimated from {blends.blended} blended changes")
+
+
 def distrust_bad_timestamps(frames: FrameIds) -> FrameIds:
     """Treat frames whose timestamps break the camera's frame grid as missed detections.
 
@@ -250,7 +278,8 @@ def distrust_bad_timestamps(frames: FrameIds) -> FrameIds:
         )
     bad = np.zeros(len(frames.ids), bool)
     bad[1:-1] = r[:-1] & r[1:]
-    return FrameIds(frames.times, np.where(bad, NO_ID, frames.ids).astype(np.int32))
+    ids = np.where(bad, NO_ID, frames.ids).astype(np.int32)
+    return FrameIds(frames.times, ids, frames.thumbs)
 
 
 def refresh_lock_warnings(frames: FrameIds) -> list[str]:
@@ -398,7 +427,7 @@ def _run(ctx: StageContext) -> str:
 
 STAGE = Stage(
     name="sync",
-    version=2,
+    version=3,  # 3: brackets from measured blends, GoPro exposure estimated
     run=_run,
     inputs=session_inputs,
     outputs=(SYNC_JSON,),

@@ -5,7 +5,8 @@ shows none or more than one (a frame taken mid-change can show a blend that read
 either id, neither, or both; the aligner's brackets are sound for each case). GoPro
 frames are detected on a downscaled luma plane (ids need no sub-pixel corners) in worker
 threads while the decoder runs, so detection keeps up with decode; a keyframe scan first
-finds the sync phases so that only they are decoded densely.
+finds the sync phases so that only they are decoded densely, and of those frames a small
+thumbnail is kept, from which `sync_exposure` measures blends.
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ from shared.sync_markers import SYNC_ID_MAX, SYNC_ID_MIN
 NO_ID = -1
 DETECT_WIDTH = 480  # px: the GoPro frame is downscaled to this width for detection
 SYNC_CAMERA_WIDTH = 640  # the sync camera (640x480) is detected at full size
+THUMB_WIDTH = 96  # px: kept per densely decoded GoPro frame to measure blends
 
 
 @dataclass(frozen=True)
@@ -35,6 +37,9 @@ class FrameIds:
 
     times: np.ndarray  # int64 ns (sync camera, session clock) or float64 s (GoPro video time)
     ids: np.ndarray  # int32
+    # small images for blend fractions, by frame index: an (n, h, w) uint8 array, or a dict
+    # holding only the frames detected densely (the sync camera's)
+    thumbs: np.ndarray | dict[int, np.ndarray] | None = None
 
     @property
     def detected(self) -> int:
@@ -82,10 +87,14 @@ class _SparseScan:
         self.misses = every  # start sparse
         self.ids: list[int] = []
         self.jpegs: dict[int, bytes] = {}
+        self.thumbs: dict[int, np.ndarray] = {}
 
-    def _id(self, jpeg: bytes) -> int:
-        gray = simplejpeg.decode_jpeg(jpeg, colorspace="GRAY")[:, :, 0]
-        return frame_id(self.detector, downscale(gray, SYNC_CAMERA_WIDTH))
+    def _id(self, jpeg: bytes, index: int) -> int:
+        gray = downscale(
+            simplejpeg.decode_jpeg(jpeg, colorspace="GRAY")[:, :, 0], SYNC_CAMERA_WIDTH
+        )
+        self.thumbs[index] = thumbnail(gray)
+        return frame_id(self.detector, gray)
 
     def add(self, jpeg: bytes) -> None:
         i = len(self.ids)
@@ -96,12 +105,12 @@ class _SparseScan:
             self.jpegs[i] = jpeg
             self._forget()
             return
-        marker = self._id(jpeg)
+        marker = self._id(jpeg, i)
         self.ids.append(marker)
         self.misses = 0 if marker != NO_ID else self.misses + 1
         if marker != NO_ID and not dense:
             for k in self.buffer:  # the frames just before the phase's first probe hit
-                self.ids[k] = self._id(self.jpegs[k])
+                self.ids[k] = self._id(self.jpegs[k], k)
         if marker != NO_ID:
             self.buffer.clear()
             self.jpegs.clear()
@@ -120,29 +129,43 @@ def detect_sync_camera(raw_dir: Path, topic: str, scan_every: int = 8) -> FrameI
         times.append(frame.log_time_ns)
         scan.add(frame.jpeg)
     order = np.argsort(np.asarray(times, np.int64), kind="stable")
-    return FrameIds(np.asarray(times, np.int64)[order], np.asarray(scan.ids, np.int32)[order])
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    thumbs = {int(rank[i]): t for i, t in scan.thumbs.items()}
+    return FrameIds(
+        np.asarray(times, np.int64)[order], np.asarray(scan.ids, np.int32)[order], thumbs
+    )
 
 
-def _detect_frames(frames, width: int, workers: int) -> FrameIds:
-    """Ids of the given GrayFrames; detection overlaps decoding in `workers` threads."""
+def thumbnail(gray: np.ndarray) -> np.ndarray:
+    h, w = gray.shape
+    return cv2.resize(gray, (THUMB_WIDTH, round(h * THUMB_WIDTH / w)), interpolation=cv2.INTER_AREA)
+
+
+def _detect_frames(frames, width: int, workers: int, thumbs: bool = False) -> FrameIds:
+    """Ids of the given GrayFrames; detection overlaps decoding in `workers` threads.
+    With `thumbs`, a `thumbnail` of every frame is kept too."""
     local = threading.local()
 
-    def work(gray: np.ndarray) -> int:
+    def work(gray: np.ndarray) -> tuple[int, np.ndarray | None]:
         if not hasattr(local, "detector"):
             local.detector = make_detector()
-        return frame_id(local.detector, downscale(gray, width))
+        small = downscale(gray, width)
+        return frame_id(local.detector, small), thumbnail(small) if thumbs else None
 
     times: list[float] = []
-    ids: list[int] = []
+    out: list[tuple[int, np.ndarray | None]] = []
     pending: deque = deque()
     with ThreadPoolExecutor(workers) as pool:
         for frame in frames:
             while len(pending) >= 2 * workers:
-                ids.append(pending.popleft().result())
+                out.append(pending.popleft().result())
             pending.append(pool.submit(work, frame.gray))
             times.append(frame.time_s)
-        ids.extend(f.result() for f in pending)
-    return FrameIds(np.asarray(times, np.float64), np.asarray(ids, np.int32))
+        out.extend(f.result() for f in pending)
+    ids = np.asarray([i for i, _ in out], np.int32)
+    kept = np.stack([t for _, t in out]) if thumbs and out else None
+    return FrameIds(np.asarray(times, np.float64), ids, kept)
 
 
 def marker_spans(keys: FrameIds) -> list[tuple[float, float]]:
@@ -172,4 +195,4 @@ def detect_gopro(
     spans = marker_spans(keys)
     if not spans:
         return keys
-    return _detect_frames(iter_gray_frames(chapters, spans=spans), width, workers)
+    return _detect_frames(iter_gray_frames(chapters, spans=spans), width, workers, thumbs=True)

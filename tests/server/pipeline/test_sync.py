@@ -61,7 +61,7 @@ def test_one_phase_says_drift_unknown(one_phase):
 
 
 def _shifted(frames: FrameIds, shift_ns: int) -> FrameIds:
-    return FrameIds(frames.times + shift_ns, frames.ids)
+    return FrameIds(frames.times + shift_ns, frames.ids, frames.thumbs)
 
 
 def test_any_coarse_offset(two_phase):
@@ -80,7 +80,7 @@ def test_robust_to_missed_and_spurious_detections(two_phase):
     ids[spurious] = rng.integers(100, 1000, spurious.sum())
     missed = rng.random(len(ids)) < 0.10
     ids[missed] = -1
-    gp = FrameIds(two_phase.gp.times, ids)
+    gp = FrameIds(two_phase.gp.times, ids, two_phase.gp.thumbs)
     result = align(two_phase.pi, gp, PI_EXPOSURE, GP_EXPOSURE)
     assert np.abs(frame_errors_ms(result, two_phase.session)).max() < MAX_ERROR_MS
 
@@ -98,7 +98,7 @@ def _jittered(frames: FrameIds, fraction: float, amplitude_ms: int, seed: int) -
     bad = rng.random(len(times)) < fraction
     times[bad] += rng.integers(-amplitude_ms * 10**6, amplitude_ms * 10**6, bad.sum())
     order = np.argsort(times)
-    return FrameIds(times[order], frames.ids[order])
+    return FrameIds(times[order], frames.ids[order])  # no thumbnails: the ids' brackets
 
 
 def test_refuses_timestamps_that_are_not_capture_times(two_phase):
@@ -117,7 +117,7 @@ def test_refuses_contradicting_phases(two_phase):
     """The GoPro's second phase 200 ms off its first (a frame gap between chapters)."""
     times = two_phase.gp.times.copy()
     times[times > times[-1] / 2] += 0.2
-    gp = FrameIds(times, two_phase.gp.ids)
+    gp = FrameIds(times, two_phase.gp.ids, two_phase.gp.thumbs)
     with pytest.raises(SyncError, match="contradict"):
         align(two_phase.pi, gp, PI_EXPOSURE, GP_EXPOSURE)
 
