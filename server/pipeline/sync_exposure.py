@@ -80,14 +80,18 @@ def blend_changes(frames: FrameIds) -> BlendChanges:
     return BlendChanges(s_lo.astype(float), w_lo, s_hi.astype(float), w_hi, old, new, int(bl.sum()))
 
 
+OUTLIER_MS = 0.5  # a match the least-violation exposure violates by more is left out
+
+
 def estimate_exposure(
     pi: Changes, ip: np.ndarray, gp: BlendChanges, ig: np.ndarray, max_s: float
 ) -> float:
-    """Exposure (s) maximising the smallest slack of every matched pair's overlap.
+    """Exposure (s) maximising the smallest slack of every matched pair's overlap, after
+    leaving out the matches that the least-L1-violation (offset, drift, exposure) violates.
 
     Variables (ms): offset o, drift u (ppm, about the GoPro brackets' centre), exposure e in
-    [0, max_s], margin d. A GoPro time b maps to o + b + u 1e-6 (b - centre); the scale's
-    effect on e (< 1e-3 of it) is ignored.
+    [0, max_s]. A GoPro time b maps to o + b + u 1e-6 (b - centre); the scale's effect on
+    e (< 1e-3 of it) is ignored.
     """
     a_lo, a_hi = pi.lo[ip] * 1e3, pi.hi[ip] * 1e3
     b_lo, b_hi = gp.s_lo[ig] * 1e3, gp.s_hi[ig] * 1e3
@@ -96,16 +100,25 @@ def estimate_exposure(
     k_lo, k_hi = (b_lo - centre) * 1e-6, (b_hi - centre) * 1e-6
     n = len(ip)
     ones = np.ones(n)
-    # mapped GoPro lo <= Pi hi - d ; Pi lo <= mapped GoPro hi - d
-    a_ub = np.concatenate(
-        [np.stack([ones, k_lo, w_lo, ones], 1), np.stack([-ones, -k_hi, -w_hi, ones], 1)]
-    )
+    # mapped GoPro lo <= Pi hi ; Pi lo <= mapped GoPro hi
+    a_ub = np.concatenate([np.stack([ones, k_lo, w_lo], 1), np.stack([-ones, -k_hi, -w_hi], 1)])
     b_ub = np.concatenate([a_hi - b_lo, b_hi - a_lo])
-    bounds = [(None, None), (-1000, 1000), (0, max_s * 1e3), (None, None)]
-    res = linprog([0, 0, 0, -1], A_ub=a_ub, b_ub=b_ub, bounds=bounds, method="highs")
+    bounds = [(None, None), (-1000, 1000), (0, max_s * 1e3)]
+    slack = np.concatenate([-np.eye(n), -np.eye(n)])
+    x = _solve(np.r_[0, 0, 0, np.ones(n)], np.hstack([a_ub, slack]), b_ub,
+               bounds + [(0, None)] * n)  # fmt: skip
+    keep = np.tile(x[3:] <= OUTLIER_MS, 2)
+    a_ub, b_ub = a_ub[keep], b_ub[keep]
+    x = _solve([0, 0, 0, -1], np.hstack([a_ub, np.ones((len(a_ub), 1))]), b_ub,
+               bounds + [(None, None)])  # fmt: skip
+    return float(x[2]) * 1e-3
+
+
+def _solve(c, a_ub, b_ub, bounds) -> np.ndarray:
+    res = linprog(c, A_ub=a_ub, b_ub=b_ub, bounds=bounds, method="highs")
     if res.status != 0:
         raise ValueError(f"exposure estimate failed: {res.message}")
-    return float(res.x[2]) * 1e-3
+    return res.x
 
 
 def matched(pi: Changes, gp: Changes, m: Matches) -> tuple[np.ndarray, np.ndarray]:
