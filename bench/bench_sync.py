@@ -203,7 +203,7 @@ def main(argv: list[str] | None = None) -> None:
     )
     args = ap.parse_args(argv if argv is not None else [])
     t0 = time.perf_counter()
-    if not args.skip_accuracy:
+    if not args.skip_accuracy and args.hard_seeds:
         hard_table(args.hard_seeds, args.dither_fps)
     if not args.skip_accuracy and not args.skip_easy:
         phase = 10.0 if args.quick else 15.0

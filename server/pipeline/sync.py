@@ -40,6 +40,10 @@ PLAUSIBLE_DRIFT_PPM = 100.0  # GoPro clocks: users report ~40 ppm
 BAD_INTERVAL_S = 0.002  # a frame interval this far from a whole number of periods is bad
 MAX_BAD_INTERVALS = 0.2
 MAX_UNCERTAINTY_MS = 8.0  # posterior sd of the aligned time beyond which the fit is refused
+PHASE_WARN_Z = 3.0  # a phase this many sds off the mapping gets a warning
+PHASE_REFUSE_Z = 6.0  # ...and this many, and PHASE_REFUSE_MS, refuses the fit
+PHASE_REFUSE_MS = 5.0
+PHASE_SD_FLOOR_MS = 0.25  # the per-phase sd is never taken smaller (grid, bracket noise)
 
 
 class SyncError(ValueError):
@@ -52,6 +56,17 @@ class SyncWindow(BaseModel):
     gopro_start_s: float
     gopro_stop_s: float
     n_matches: int
+
+
+class PhaseOffset(BaseModel):
+    """One sync phase fitted on its own (scale 1), against the whole session's mapping."""
+
+    gopro_t_s: float = Field(description="GoPro video time at the phase's centre")
+    n_matches: int
+    offset_ms: float = Field(
+        description="the phase's own session-minus-GoPro offset minus the mapping's there"
+    )
+    sd_ms: float = Field(description="posterior sd of the phase's own offset")
 
 
 class SyncResidual(BaseModel):
@@ -108,6 +123,12 @@ class SyncResult(SyncFit):
         description="largest possible smallest margin inside every bracket (< 0: jitter)"
     )
     warnings: list[str] = Field(default_factory=list)
+    phases: list[PhaseOffset] = Field(
+        default_factory=list, description="each sync phase's own offset, against the mapping"
+    )
+    phase_spread_ms: float = Field(
+        default=0.0, description="largest minus smallest of the phases' offset_ms"
+    )
     residuals: list[SyncResidual]
     sync_camera: CameraSummary
     gopro: CameraSummary
@@ -223,6 +244,8 @@ def align(
             "sync phase"
         )
     width = max(sync_fit.region_extent(matches, fit, estimate_scale, t) for t in (0.0, t_end))
+    phases = phase_offsets(matches.take(fit.inliers), fit.mapping)
+    warnings = refresh_lock_warnings(pi_frames) + phase_disagreement(phases)
     return _result(
         ref_ns,
         matches,
@@ -231,7 +254,9 @@ def align(
         feasible_width_ms=width * 1e3,
         uncertainty_ms=sd_ms,
         n_seen_both=n_seen,
-        warnings=refresh_lock_warnings(pi_frames),
+        warnings=warnings,
+        phases=phases,
+        phase_spread_ms=max(p.offset_ms for p in phases) - min(p.offset_ms for p in phases),
         drift_unknown_error_ms=None if estimate_scale else _drift_unknown_ms(matches, t_end),
         sync_camera=_summary(pi_frames, pi, pi_exposure),
         gopro=_summary(gp_frames, gp, gp_exposure),
@@ -256,6 +281,48 @@ def _blend_brackets(
     except (FitError, ValueError) as exc:
         raise SyncError(f"the GoPro's exposure could not be estimated: {exc}") from exc
     return blends.at(e), (e, e, f"estimated from {blends.blended} blended changes")
+
+
+def phase_offsets(m: Matches, mapping: sync_fit.Mapping) -> list[PhaseOffset]:
+    """Each phase's own offset (scale 1, posterior mean and sd) minus the mapping's there."""
+    out = []
+    for g in phase_groups(m.a_mid):
+        phase = m.take(np.isin(np.arange(len(m)), g))
+        try:
+            post = sync_fit.posterior_mean(phase, False, JITTER_TOL_S)
+        except FitError:
+            continue
+        centre = float(np.mean(phase.b_mid))
+        own = post.mapping(centre) - centre
+        out.append(
+            PhaseOffset(
+                gopro_t_s=centre,
+                n_matches=len(g),
+                offset_ms=(own - (mapping(centre) - centre)) * 1e3,
+                sd_ms=post.sd_s(centre) * 1e3,
+            )
+        )
+    return out
+
+
+def phase_disagreement(phases: list[PhaseOffset]) -> list[str]:
+    """Warnings for phases further off the mapping than their sd allows; raises SyncError
+    when one is off by more than PHASE_REFUSE_Z sds and PHASE_REFUSE_MS."""
+    out = []
+    for p in phases:
+        z = abs(p.offset_ms) / max(p.sd_ms, PHASE_SD_FLOOR_MS)
+        where = f"the sync phase at {p.gopro_t_s:.1f} s of GoPro video"
+        if z > PHASE_REFUSE_Z and abs(p.offset_ms) > PHASE_REFUSE_MS:
+            raise SyncError(
+                f"phase disagreement: {where} is {p.offset_ms:+.1f} ms off the mapping the "
+                f"others give ({z:.0f} sd): the clocks jumped or a phase was misread"
+            )
+        if z > PHASE_WARN_Z:
+            out.append(
+                f"phase disagreement: {where} is {p.offset_ms:+.2f} ms off the mapping "
+                f"({z:.1f} sd, sd {p.sd_ms:.2f} ms)"
+            )
+    return out
 
 
 def distrust_bad_timestamps(frames: FrameIds) -> FrameIds:

@@ -8,8 +8,16 @@ import shutil
 import numpy as np
 import pytest
 
-from server.pipeline.sync import SyncError, align, refresh_lock_warnings, run_sync
+from server.pipeline.sync import (
+    SyncError,
+    align,
+    phase_disagreement,
+    phase_offsets,
+    refresh_lock_warnings,
+    run_sync,
+)
 from server.pipeline.sync_detect import FrameIds, detect_gopro, detect_sync_camera
+from server.pipeline.sync_fit import Mapping, Matches
 from server.pipeline.video import probe_chapters, session_gopro_files
 from shared.topics import SYNC_IMAGE
 from synth.gopro_session import (
@@ -226,3 +234,51 @@ def test_sparse_scan_of_the_sync_camera_misses_no_marker_frame(two_phase):
     assert np.array_equal(dense.times, scanned.times)
     assert np.array_equal(dense.ids, scanned.ids)
     assert (dense.ids != -1).sum() > 400
+
+
+def _three_phase_matches(shift_third_ms: float) -> Matches:
+    """Exact brackets of changes in three 6 s phases (sync camera 29.5 fps, GoPro 59.94 fps,
+    one clock), the third phase's GoPro times moved by `shift_third_ms`."""
+    rng = np.random.default_rng(12)
+    rows = []
+    for start, shift in ((0.0, 0.0), (60.0, 0.0), (120.0, shift_third_ms * 1e-3)):
+        for c in start + np.sort(rng.uniform(0, 6, 50)):
+            a = np.floor(c * 29.5) / 29.5
+            b = np.floor(c * 59.94) / 59.94
+            rows.append((a, a + 1 / 29.5, b - shift, b + 1 / 59.94 - shift))
+    return Matches(*map(np.asarray, zip(*rows, strict=True)))
+
+
+def test_phase_offsets_agree_on_one_clock():
+    phases = phase_offsets(_three_phase_matches(0.0), Mapping(0.0, 1.0))
+    assert len(phases) == 3 and all(p.n_matches == 50 for p in phases)
+    assert all(abs(p.offset_ms) < 3 * max(p.sd_ms, 0.25) for p in phases)
+    assert phase_disagreement(phases) == []
+
+
+def test_phase_disagreement_refuses_a_phase_off_the_mapping():
+    phases = phase_offsets(_three_phase_matches(12.0), Mapping(0.0, 1.0))
+    assert phases[2].offset_ms == pytest.approx(12.0, abs=3 * phases[2].sd_ms)
+    with pytest.raises(SyncError, match="phase disagreement"):
+        phase_disagreement(phases)
+    warned = phase_offsets(_three_phase_matches(4.0), Mapping(0.0, 1.0))
+    assert any("phase disagreement" in w for w in phase_disagreement(warned))
+
+
+def test_card_conditions_untagged_gopro_exposure_from_blends(tmp_path):
+    """30 fps against a refresh-drawn ~60 Hz screen with timer jitter, a 10 ms sync exposure
+    and a GoPro clip with no shutter tag: the exposure comes from the blends."""
+    spec = SessionSpec(
+        seed=31, duration_s=30.0, phase_s=6.0, drift_ppm=60.0, pi_exposure_us=10_000,
+        display_hz=59.97, display_jitter_s=0.0015, gopro_shutter_tagged=False,
+        pi_sync_fps=29.5, dense_only_in_phases=True, tactile=False,
+    )  # fmt: skip
+    session = generate_session(tmp_path, spec)
+    result = run_sync(session.session_dir)
+    assert result.gopro.exposure_source.startswith("estimated from")
+    assert result.gopro.exposure_s == pytest.approx(1 / 240, abs=0.002)
+    assert np.abs(frame_errors_ms(result, session)).max() < MAX_ERROR_MS
+    assert len(result.phases) == 2
+    assert result.phase_spread_ms == pytest.approx(
+        max(p.offset_ms for p in result.phases) - min(p.offset_ms for p in result.phases)
+    )
