@@ -33,7 +33,7 @@ from synth.gopro_session import (
 )
 
 DURATIONS_S = (60, 120, 240, 300, 600, 900, 1200, 1500, 1800, 1800)
-HARD_DURATIONS_S = (40, 60, 120, 300)
+HARD_DURATIONS_S = (40, 60, 120, 300, 900, 1800)
 DITHER_FPS = 29.5  # the recorder's sync-camera rate during sync phases (a detuned 30 fps)
 
 
@@ -188,7 +188,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--skip-accuracy", action="store_true")
     ap.add_argument("--skip-easy", action="store_true", help="only the card's-conditions table")
     ap.add_argument(
-        "--hard-seeds", type=int, default=4, help="sessions of 40 s to 5 min at the card's rates"
+        "--hard-seeds", type=int, default=6, help="sessions of 40 s to 30 min at the card's rates"
     )
     ap.add_argument(
         "--dither-fps",

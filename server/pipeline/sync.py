@@ -40,6 +40,8 @@ PLAUSIBLE_DRIFT_PPM = 100.0  # GoPro clocks: users report ~40 ppm
 BAD_INTERVAL_S = 0.002  # a frame interval this far from a whole number of periods is bad
 MAX_BAD_INTERVALS = 0.2
 MAX_UNCERTAINTY_MS = 8.0  # posterior sd of the aligned time beyond which the fit is refused
+MIN_BLENDS = 5  # blended GoPro changes needed to estimate its exposure
+GOPRO_LOCK_FRACTION = 0.05  # fewer blended changes than this: the GoPro locks to the display
 PHASE_WARN_Z = 3.0  # a phase this many sds off the mapping gets a warning
 PHASE_REFUSE_Z = 6.0  # ...and this many, and PHASE_REFUSE_MS, refuses the fit
 PHASE_REFUSE_MS = 5.0
@@ -245,7 +247,11 @@ def align(
         )
     width = max(sync_fit.region_extent(matches, fit, estimate_scale, t) for t in (0.0, t_end))
     phases = phase_offsets(matches.take(fit.inliers), fit.mapping)
-    warnings = refresh_lock_warnings(pi_frames) + phase_disagreement(phases)
+    warnings = (
+        refresh_lock_warnings(pi_frames)
+        + gopro_lock_warnings(gp_frames, len(gp))
+        + phase_disagreement(phases)
+    )
     return _result(
         ref_ns,
         matches,
@@ -272,6 +278,9 @@ def _blend_brackets(
     if exposure[0] == exposure[1]:
         return blends.at(exposure[0]), exposure
     longest_s = exposure[1]
+    if blends.blended < MIN_BLENDS:
+        e = longest_s / 2  # the exposure cannot be told from the offset: take the middle
+        return blends.at(e), (e, e, f"unknown: {blends.blended} blended changes, half a frame")
     guess = blends.at(longest_s / 2)
     matches, _ = _robust_matches(pi, guess)
     try:
@@ -325,6 +334,23 @@ def phase_disagreement(phases: list[PhaseOffset]) -> list[str]:
     return out
 
 
+def gopro_lock_warnings(gp_frames: FrameIds, n_changes: int) -> list[str]:
+    """A warning when hardly any GoPro frame shows a blend: its frames are locked to the
+    display's refresh (e.g. 59.94 fps against 59.94 Hz), so every change falls at the same
+    phase of its frames and its brackets do not narrow."""
+    if gp_frames.thumbs is None or n_changes == 0:
+        return []
+    blended = sync_exposure.blend_changes(gp_frames).blended
+    if blended >= max(MIN_BLENDS, GOPRO_LOCK_FRACTION * n_changes):
+        return []
+    return [
+        f"only {blended} of the GoPro's {n_changes} marker changes fell inside an exposure: "
+        "its frames are locked to the display's refresh, which can bias the alignment by up "
+        "to a quarter of its frame period; show /sync on a display whose refresh is not the "
+        "GoPro's frame rate (or change the GoPro's rate)"
+    ]
+
+
 def distrust_bad_timestamps(frames: FrameIds) -> FrameIds:
     """Treat frames whose timestamps break the camera's frame grid as missed detections.
 
@@ -365,7 +391,7 @@ def refresh_lock_warnings(frames: FrameIds) -> list[str]:
                 f"the sync camera's frame period ({period * 1e3:.2f} ms) is {round(k)} refreshes "
                 f"of a {hz:g} Hz display: changes drawn on refresh do not dither against its "
                 "frames, which can bias the alignment by several ms; run it at a rate that "
-                "does not divide the refresh (e.g. 27 fps)"
+                "does not divide the refresh (e.g. 29.5 fps)"
             )
             break
     return out
