@@ -11,12 +11,14 @@ import pytest
 from server.pipeline.sync import (
     SyncError,
     align,
+    gopro_lock_warnings,
     phase_disagreement,
     phase_offsets,
     refresh_lock_warnings,
     run_sync,
 )
 from server.pipeline.sync_detect import FrameIds, detect_gopro, detect_sync_camera
+from server.pipeline.sync_exposure import blend_changes
 from server.pipeline.sync_fit import Mapping, Matches
 from server.pipeline.video import probe_chapters, session_gopro_files
 from shared.topics import SYNC_IMAGE
@@ -282,3 +284,25 @@ def test_card_conditions_untagged_gopro_exposure_from_blends(tmp_path):
     assert result.phase_spread_ms == pytest.approx(
         max(p.offset_ms for p in result.phases) - min(p.offset_ms for p in result.phases)
     )
+
+
+def _blocks(blend: bool) -> FrameIds:
+    """60 fps frames showing ids 100, 101, ... for 6 frames each; with `blend`, the frame
+    before each change shows 40 % of the next marker."""
+    rng = np.random.default_rng(3)
+    looks = {i: rng.integers(0, 255, (8, 8)).astype(np.float32) for i in range(100, 140)}
+    ids = np.repeat(np.arange(100, 140), 6).astype(np.int32)
+    thumbs = np.stack([looks[i] for i in ids])
+    if blend:
+        last = np.flatnonzero(ids[1:] != ids[:-1])
+        thumbs[last] = 0.6 * thumbs[last] + 0.4 * thumbs[last + 1]
+    return FrameIds(np.arange(len(ids)) / 60.0, ids, thumbs.astype(np.uint8))
+
+
+def test_warns_when_the_gopro_locks_to_the_display():
+    (warning,) = gopro_lock_warnings(_blocks(blend=False), 39)
+    assert "locked to the display's refresh" in warning
+    assert gopro_lock_warnings(_blocks(blend=True), 39) == []
+    measured = blend_changes(_blocks(blend=True))
+    assert measured.blended == 39
+    assert np.allclose(measured.w_lo, 0.6, atol=0.02)  # the change came 0.6 e into the frame
