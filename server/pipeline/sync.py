@@ -3,7 +3,8 @@
 session time (ns) = offset_ns + scale * gopro_video_seconds * 1e9 (docs/contract.md,
 "Processing outputs"). With sync phases at the start and the end of a
 session the scale (drift) is estimated; with one phase it is 1 and `drift_known` is false.
-See `sync_fit` for how the marker changes constrain the mapping.
+See `sync_fit` for how the marker changes constrain the mapping and `sync_exposure` for
+the brackets measured from blended frames (and the GoPro's exposure when unknown).
 """
 
 from __future__ import annotations

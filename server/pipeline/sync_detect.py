@@ -2,7 +2,8 @@
 
 A frame gets the id of the one `DICT_4X4_1000` marker (100-999) it shows, or -1 when it
 shows none or more than one (a frame taken mid-change can show a blend that reads as
-either id, neither, or both; the aligner's brackets are sound for each case). GoPro
+either id, neither, or both: the aligner measures those blends from thumbnails rather than
+trusting the id, see `sync_exposure`). GoPro
 frames are detected on a downscaled luma plane (ids need no sub-pixel corners) in worker
 threads while the decoder runs, so detection keeps up with decode; a keyframe scan first
 finds the sync phases so that only they are decoded densely, and of those frames a small
