@@ -3,7 +3,8 @@
 session time (ns) = offset_ns + scale * gopro_video_seconds * 1e9 (docs/contract.md,
 "Processing outputs"). With sync phases at the start and the end of a
 session the scale (drift) is estimated; with one phase it is 1 and `drift_known` is false.
-See `sync_fit` for how the marker changes constrain the mapping.
+See `sync_fit` for how the marker changes constrain the mapping and `sync_exposure` for
+the brackets measured from blended frames (and the GoPro's exposure when unknown).
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ from pathlib import Path
 import numpy as np
 from pydantic import BaseModel, Field
 
-from server.pipeline import sync_fit
+from server.pipeline import sync_exposure, sync_fit
 from server.pipeline.derived import SYNC_JSON, derived_dir, save_model
 from server.pipeline.imu import gopro_shutter_s
 from server.pipeline.stage import Stage, StageContext, StageRefused
@@ -40,6 +41,12 @@ PLAUSIBLE_DRIFT_PPM = 100.0  # GoPro clocks: users report ~40 ppm
 BAD_INTERVAL_S = 0.002  # a frame interval this far from a whole number of periods is bad
 MAX_BAD_INTERVALS = 0.2
 MAX_UNCERTAINTY_MS = 8.0  # posterior sd of the aligned time beyond which the fit is refused
+MIN_BLENDS = 5  # blended GoPro changes needed to estimate its exposure
+GOPRO_LOCK_FRACTION = 0.05  # fewer blended changes than this: the GoPro locks to the display
+PHASE_WARN_Z = 3.0  # a phase this many sds off the mapping gets a warning
+PHASE_REFUSE_Z = 6.0  # ...and this many, and PHASE_REFUSE_MS, refuses the fit
+PHASE_REFUSE_MS = 5.0
+PHASE_SD_FLOOR_MS = 0.25  # the per-phase sd is never taken smaller (grid, bracket noise)
 
 
 class SyncError(ValueError):
@@ -52,6 +59,17 @@ class SyncWindow(BaseModel):
     gopro_start_s: float
     gopro_stop_s: float
     n_matches: int
+
+
+class PhaseOffset(BaseModel):
+    """One sync phase fitted on its own (scale 1), against the whole session's mapping."""
+
+    gopro_t_s: float = Field(description="GoPro video time at the phase's centre")
+    n_matches: int
+    offset_ms: float = Field(
+        description="the phase's own session-minus-GoPro offset minus the mapping's there"
+    )
+    sd_ms: float = Field(description="posterior sd of the phase's own offset")
 
 
 class SyncResidual(BaseModel):
@@ -108,6 +126,12 @@ class SyncResult(SyncFit):
         description="largest possible smallest margin inside every bracket (< 0: jitter)"
     )
     warnings: list[str] = Field(default_factory=list)
+    phases: list[PhaseOffset] = Field(
+        default_factory=list, description="each sync phase's own offset, against the mapping"
+    )
+    phase_spread_ms: float = Field(
+        default=0.0, description="largest minus smallest of the phases' offset_ms"
+    )
     residuals: list[SyncResidual]
     sync_camera: CameraSummary
     gopro: CameraSummary
@@ -197,8 +221,16 @@ def align(
     ref_ns = int(pi_frames.times[0])
     pi_s = (pi_frames.times - ref_ns).astype(np.float64) * 1e-9
     pi = sync_fit.extract_changes(pi_s, pi_frames.ids, pi_exposure[:2])
+    if pi_frames.thumbs is not None and pi_exposure[0] == pi_exposure[1]:
+        blends = sync_exposure.blend_changes(FrameIds(pi_s, pi_frames.ids, pi_frames.thumbs))
+        pi = blends.at(pi_exposure[0])
     gp = sync_fit.extract_changes(gp_frames.times, gp_frames.ids, gp_exposure[:2])
     _require_phase(pi_frames, gp_frames, pi, gp)
+    if gp_frames.thumbs is not None:
+        if gp_exposure[0] != gp_exposure[1] and len(gp_frames.times) > 2:
+            period = float(np.median(np.diff(gp_frames.times)))  # the clip may have gaps
+            gp_exposure = (0.0, min(gp_exposure[1], period), gp_exposure[2])
+        gp, gp_exposure = _blend_brackets(pi, gp_frames, gp_exposure)
     matches, n_seen = _robust_matches(pi, gp)
     estimate_scale = _spans_drift(matches)
     try:
@@ -215,6 +247,12 @@ def align(
             "sync phase"
         )
     width = max(sync_fit.region_extent(matches, fit, estimate_scale, t) for t in (0.0, t_end))
+    phases = phase_offsets(matches.take(fit.inliers), fit.mapping)
+    warnings = (
+        refresh_lock_warnings(pi_frames)
+        + gopro_lock_warnings(gp_frames, len(gp))
+        + phase_disagreement(phases)
+    )
     return _result(
         ref_ns,
         matches,
@@ -223,11 +261,95 @@ def align(
         feasible_width_ms=width * 1e3,
         uncertainty_ms=sd_ms,
         n_seen_both=n_seen,
-        warnings=refresh_lock_warnings(pi_frames),
+        warnings=warnings,
+        phases=phases,
+        phase_spread_ms=max(p.offset_ms for p in phases) - min(p.offset_ms for p in phases),
         drift_unknown_error_ms=None if estimate_scale else _drift_unknown_ms(matches, t_end),
         sync_camera=_summary(pi_frames, pi, pi_exposure),
         gopro=_summary(gp_frames, gp, gp_exposure),
     )
+
+
+def _blend_brackets(
+    pi: Changes, gp_frames: FrameIds, exposure: Exposure
+) -> tuple[Changes, Exposure]:
+    """The GoPro's changes bracketed by its blends (see `sync_exposure`), at its exposure,
+    or, when that is unknown, at the exposure the blends say."""
+    blends = sync_exposure.blend_changes(gp_frames)
+    if exposure[0] == exposure[1]:
+        return blends.at(exposure[0]), exposure
+    longest_s = exposure[1]
+    if blends.blended < MIN_BLENDS:
+        e = longest_s / 2  # the exposure cannot be told from the offset: take the middle
+        return blends.at(e), (e, e, f"unknown: {blends.blended} blended changes, half a frame")
+    guess = blends.at(longest_s / 2)
+    matches, _ = _robust_matches(pi, guess)
+    try:
+        first = sync_fit.fit_intervals(matches, _spans_drift(matches), JITTER_TOL_S)
+        ip, ig = sync_exposure.matched(pi, guess, matches.take(first.inliers))
+        e = sync_exposure.estimate_exposure(pi, ip, blends, ig, longest_s)
+    except (FitError, ValueError) as exc:
+        raise SyncError(f"the GoPro's exposure could not be estimated: {exc}") from exc
+    return blends.at(e), (e, e, f"estimated from {blends.blended} blended changes")
+
+
+def phase_offsets(m: Matches, mapping: sync_fit.Mapping) -> list[PhaseOffset]:
+    """Each phase's own offset (scale 1, posterior mean and sd) minus the mapping's there."""
+    out = []
+    for g in phase_groups(m.a_mid):
+        phase = m.take(np.isin(np.arange(len(m)), g))
+        try:
+            post = sync_fit.posterior_mean(phase, False, JITTER_TOL_S)
+        except FitError:
+            continue
+        centre = float(np.mean(phase.b_mid))
+        own = post.mapping(centre) - centre
+        out.append(
+            PhaseOffset(
+                gopro_t_s=centre,
+                n_matches=len(g),
+                offset_ms=(own - (mapping(centre) - centre)) * 1e3,
+                sd_ms=post.sd_s(centre) * 1e3,
+            )
+        )
+    return out
+
+
+def phase_disagreement(phases: list[PhaseOffset]) -> list[str]:
+    """Warnings for phases further off the mapping than their sd allows; raises SyncError
+    when one is off by more than PHASE_REFUSE_Z sds and PHASE_REFUSE_MS."""
+    out = []
+    for p in phases:
+        z = abs(p.offset_ms) / max(p.sd_ms, PHASE_SD_FLOOR_MS)
+        where = f"the sync phase at {p.gopro_t_s:.1f} s of GoPro video"
+        if z > PHASE_REFUSE_Z and abs(p.offset_ms) > PHASE_REFUSE_MS:
+            raise SyncError(
+                f"phase disagreement: {where} is {p.offset_ms:+.1f} ms off the mapping the "
+                f"others give ({z:.0f} sd): the clocks jumped or a phase was misread"
+            )
+        if z > PHASE_WARN_Z:
+            out.append(
+                f"phase disagreement: {where} is {p.offset_ms:+.2f} ms off the mapping "
+                f"({z:.1f} sd, sd {p.sd_ms:.2f} ms)"
+            )
+    return out
+
+
+def gopro_lock_warnings(gp_frames: FrameIds, n_changes: int) -> list[str]:
+    """A warning when hardly any GoPro frame shows a blend: its frames are locked to the
+    display's refresh (e.g. 59.94 fps against 59.94 Hz), so every change falls at the same
+    phase of its frames and its brackets do not narrow."""
+    if gp_frames.thumbs is None or n_changes == 0:
+        return []
+    blended = sync_exposure.blend_changes(gp_frames).blended
+    if blended >= max(MIN_BLENDS, GOPRO_LOCK_FRACTION * n_changes):
+        return []
+    return [
+        f"only {blended} of the GoPro's {n_changes} marker changes fell inside an exposure: "
+        "its frames are locked to the display's refresh, which can bias the alignment by up "
+        "to a quarter of its frame period; show /sync on a display whose refresh is not the "
+        "GoPro's frame rate (or change the GoPro's rate)"
+    ]
 
 
 def distrust_bad_timestamps(frames: FrameIds) -> FrameIds:
@@ -250,7 +372,8 @@ def distrust_bad_timestamps(frames: FrameIds) -> FrameIds:
         )
     bad = np.zeros(len(frames.ids), bool)
     bad[1:-1] = r[:-1] & r[1:]
-    return FrameIds(frames.times, np.where(bad, NO_ID, frames.ids).astype(np.int32))
+    ids = np.where(bad, NO_ID, frames.ids).astype(np.int32)
+    return FrameIds(frames.times, ids, frames.thumbs)
 
 
 def refresh_lock_warnings(frames: FrameIds) -> list[str]:
@@ -269,7 +392,7 @@ def refresh_lock_warnings(frames: FrameIds) -> list[str]:
                 f"the sync camera's frame period ({period * 1e3:.2f} ms) is {round(k)} refreshes "
                 f"of a {hz:g} Hz display: changes drawn on refresh do not dither against its "
                 "frames, which can bias the alignment by several ms; run it at a rate that "
-                "does not divide the refresh (e.g. 27 fps)"
+                "does not divide the refresh (e.g. 29.5 fps)"
             )
             break
     return out
@@ -398,7 +521,7 @@ def _run(ctx: StageContext) -> str:
 
 STAGE = Stage(
     name="sync",
-    version=2,
+    version=3,  # 3: brackets from measured blends, GoPro exposure estimated
     run=_run,
     inputs=session_inputs,
     outputs=(SYNC_JSON,),

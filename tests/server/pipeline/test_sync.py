@@ -8,8 +8,18 @@ import shutil
 import numpy as np
 import pytest
 
-from server.pipeline.sync import SyncError, align, refresh_lock_warnings, run_sync
+from server.pipeline.sync import (
+    SyncError,
+    align,
+    gopro_lock_warnings,
+    phase_disagreement,
+    phase_offsets,
+    refresh_lock_warnings,
+    run_sync,
+)
 from server.pipeline.sync_detect import FrameIds, detect_gopro, detect_sync_camera
+from server.pipeline.sync_exposure import blend_changes
+from server.pipeline.sync_fit import Mapping, Matches
 from server.pipeline.video import probe_chapters, session_gopro_files
 from shared.topics import SYNC_IMAGE
 from synth.gopro_session import (
@@ -61,7 +71,7 @@ def test_one_phase_says_drift_unknown(one_phase):
 
 
 def _shifted(frames: FrameIds, shift_ns: int) -> FrameIds:
-    return FrameIds(frames.times + shift_ns, frames.ids)
+    return FrameIds(frames.times + shift_ns, frames.ids, frames.thumbs)
 
 
 def test_any_coarse_offset(two_phase):
@@ -80,7 +90,7 @@ def test_robust_to_missed_and_spurious_detections(two_phase):
     ids[spurious] = rng.integers(100, 1000, spurious.sum())
     missed = rng.random(len(ids)) < 0.10
     ids[missed] = -1
-    gp = FrameIds(two_phase.gp.times, ids)
+    gp = FrameIds(two_phase.gp.times, ids, two_phase.gp.thumbs)
     result = align(two_phase.pi, gp, PI_EXPOSURE, GP_EXPOSURE)
     assert np.abs(frame_errors_ms(result, two_phase.session)).max() < MAX_ERROR_MS
 
@@ -98,7 +108,7 @@ def _jittered(frames: FrameIds, fraction: float, amplitude_ms: int, seed: int) -
     bad = rng.random(len(times)) < fraction
     times[bad] += rng.integers(-amplitude_ms * 10**6, amplitude_ms * 10**6, bad.sum())
     order = np.argsort(times)
-    return FrameIds(times[order], frames.ids[order])
+    return FrameIds(times[order], frames.ids[order])  # no thumbnails: the ids' brackets
 
 
 def test_refuses_timestamps_that_are_not_capture_times(two_phase):
@@ -117,7 +127,7 @@ def test_refuses_contradicting_phases(two_phase):
     """The GoPro's second phase 200 ms off its first (a frame gap between chapters)."""
     times = two_phase.gp.times.copy()
     times[times > times[-1] / 2] += 0.2
-    gp = FrameIds(times, two_phase.gp.ids)
+    gp = FrameIds(times, two_phase.gp.ids, two_phase.gp.thumbs)
     with pytest.raises(SyncError, match="contradict"):
         align(two_phase.pi, gp, PI_EXPOSURE, GP_EXPOSURE)
 
@@ -226,3 +236,73 @@ def test_sparse_scan_of_the_sync_camera_misses_no_marker_frame(two_phase):
     assert np.array_equal(dense.times, scanned.times)
     assert np.array_equal(dense.ids, scanned.ids)
     assert (dense.ids != -1).sum() > 400
+
+
+def _three_phase_matches(shift_third_ms: float) -> Matches:
+    """Exact brackets of changes in three 6 s phases (sync camera 29.5 fps, GoPro 59.94 fps,
+    one clock), the third phase's GoPro times moved by `shift_third_ms`."""
+    rng = np.random.default_rng(12)
+    rows = []
+    for start, shift in ((0.0, 0.0), (60.0, 0.0), (120.0, shift_third_ms * 1e-3)):
+        for c in start + np.sort(rng.uniform(0, 6, 50)):
+            a = np.floor(c * 29.5) / 29.5
+            b = np.floor(c * 59.94) / 59.94
+            rows.append((a, a + 1 / 29.5, b - shift, b + 1 / 59.94 - shift))
+    return Matches(*map(np.asarray, zip(*rows, strict=True)))
+
+
+def test_phase_offsets_agree_on_one_clock():
+    phases = phase_offsets(_three_phase_matches(0.0), Mapping(0.0, 1.0))
+    assert len(phases) == 3 and all(p.n_matches == 50 for p in phases)
+    assert all(abs(p.offset_ms) < 3 * max(p.sd_ms, 0.25) for p in phases)
+    assert phase_disagreement(phases) == []
+
+
+def test_phase_disagreement_refuses_a_phase_off_the_mapping():
+    phases = phase_offsets(_three_phase_matches(12.0), Mapping(0.0, 1.0))
+    assert phases[2].offset_ms == pytest.approx(12.0, abs=3 * phases[2].sd_ms)
+    with pytest.raises(SyncError, match="phase disagreement"):
+        phase_disagreement(phases)
+    warned = phase_offsets(_three_phase_matches(4.0), Mapping(0.0, 1.0))
+    assert any("phase disagreement" in w for w in phase_disagreement(warned))
+
+
+def test_card_conditions_untagged_gopro_exposure_from_blends(tmp_path):
+    """30 fps against a refresh-drawn ~60 Hz screen with timer jitter, a 10 ms sync exposure
+    and a GoPro clip with no shutter tag: the exposure comes from the blends."""
+    spec = SessionSpec(
+        seed=31, duration_s=30.0, phase_s=6.0, drift_ppm=60.0, pi_exposure_us=10_000,
+        display_hz=59.97, display_jitter_s=0.0015, gopro_shutter_tagged=False,
+        pi_sync_fps=29.5, dense_only_in_phases=True, tactile=False,
+    )  # fmt: skip
+    session = generate_session(tmp_path, spec)
+    result = run_sync(session.session_dir)
+    assert result.gopro.exposure_source.startswith("estimated from")
+    assert result.gopro.exposure_s == pytest.approx(1 / 240, abs=0.002)
+    assert np.abs(frame_errors_ms(result, session)).max() < MAX_ERROR_MS
+    assert len(result.phases) == 2
+    assert result.phase_spread_ms == pytest.approx(
+        max(p.offset_ms for p in result.phases) - min(p.offset_ms for p in result.phases)
+    )
+
+
+def _blocks(blend: bool) -> FrameIds:
+    """60 fps frames showing ids 100, 101, ... for 6 frames each; with `blend`, the frame
+    before each change shows 40 % of the next marker."""
+    rng = np.random.default_rng(3)
+    looks = {i: rng.integers(0, 255, (8, 8)).astype(np.float32) for i in range(100, 140)}
+    ids = np.repeat(np.arange(100, 140), 6).astype(np.int32)
+    thumbs = np.stack([looks[i] for i in ids])
+    if blend:
+        last = np.flatnonzero(ids[1:] != ids[:-1])
+        thumbs[last] = 0.6 * thumbs[last] + 0.4 * thumbs[last + 1]
+    return FrameIds(np.arange(len(ids)) / 60.0, ids, thumbs.astype(np.uint8))
+
+
+def test_warns_when_the_gopro_locks_to_the_display():
+    (warning,) = gopro_lock_warnings(_blocks(blend=False), 39)
+    assert "locked to the display's refresh" in warning
+    assert gopro_lock_warnings(_blocks(blend=True), 39) == []
+    measured = blend_changes(_blocks(blend=True))
+    assert measured.blended == 39
+    assert np.allclose(measured.w_lo, 0.6, atol=0.02)  # the change came 0.6 e into the frame
