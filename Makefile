@@ -4,12 +4,12 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: install test test-export test-arm64 demo serve bench lint device-install browser clean
+.PHONY: install test test-export test-arm64 demo serve bench lint device-install browser postgres clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[device,server,slam,export,dev]'
+	$(BIN)/python -m pip install --quiet -e '.[device,server,slam,export,scale,dev]'
 	touch $(STAMP)
 
 install: $(STAMP)
@@ -24,7 +24,14 @@ browser:
 	@command -v chromium >/dev/null || (apt-get update -qq && apt-get install -y -qq chromium) \
 		|| echo "warning: could not install chromium; the browser tests will skip"
 
-test: $(STAMP) browser
+# Debian's PostgreSQL server for the catalog tests on PostgreSQL (tests/scale starts its own
+# on a temporary directory). Without root or apt they skip with a reason (fail under CI=true).
+postgres:
+	@ls /usr/lib/postgresql/*/bin/pg_ctl >/dev/null 2>&1 || \
+		(apt-get update -qq && apt-get install -y -qq postgresql) \
+		|| echo "warning: could not install postgresql; the PostgreSQL tests will skip"
+
+test: $(STAMP) browser postgres
 	$(BIN)/python -m pytest -q
 
 # LeRobot's own reader for the LeRobot export's read-back test: lerobot 0.4.4 pins

@@ -163,9 +163,9 @@ def queue_followers(
     accepted) whose followed kind has already succeeded. Only for verified sessions.
 
     Call it after the write that triggers it, in the same transaction: SQLite then orders
-    it against the other trigger, so a file that arrives while the followed job finishes
-    is seen by one of the two."""
-    row = db.get(SessionRow, session_id, populate_existing=True)
+    it against the other trigger, and on PostgreSQL the session row's lock does, so a file
+    that arrives while the followed job finishes is seen by one of the two."""
+    row = db.get(SessionRow, session_id, populate_existing=True, with_for_update=True)
     if row is None or row.status != SessionState.VERIFIED:
         return []
     held = set(
@@ -285,6 +285,36 @@ def _finish(
 # --- server side ------------------------------------------------------------------------
 
 
+def claim_next(catalog: Catalog, lease_s: float) -> int | None:
+    """Claim the oldest queued job for this process; its id, or None when none is queued.
+
+    Several server processes may share one catalog. On PostgreSQL the candidate row is
+    locked (`FOR UPDATE SKIP LOCKED`), so concurrent claimers take different jobs without
+    waiting on each other; SQLite has no row locks and serialises the claim's write
+    transaction instead. Either way the update is guarded by the queued state, so a job is
+    claimed once."""
+    with catalog.session() as db:
+        pick = select(Job.id).where(Job.state == JobState.QUEUED).order_by(Job.id).limit(1)
+        if db.get_bind().dialect.name == "postgresql":
+            pick = pick.with_for_update(skip_locked=True)
+        job_id = db.scalars(pick).first()
+        if job_id is None:
+            return None
+        t = now()
+        claimed = db.execute(
+            update(Job)
+            .where(Job.id == job_id, Job.state == JobState.QUEUED)
+            .values(
+                state=JobState.RUNNING,
+                attempts=Job.attempts + 1,
+                lease_until=t + lease_s,
+                started_at=t,
+                message="started",
+            )
+        ).rowcount
+    return job_id if claimed else None
+
+
 class EmbeddedExecutor:
     """Claims queued jobs from the catalog and runs them in a local process pool."""
 
@@ -397,25 +427,7 @@ class EmbeddedExecutor:
             return len(self._inflight)
 
     def _claim_one(self) -> int | None:
-        with self.catalog.session() as db:
-            job_id = db.scalars(
-                select(Job.id).where(Job.state == JobState.QUEUED).order_by(Job.id).limit(1)
-            ).first()
-            if job_id is None:
-                return None
-            t = now()
-            claimed = db.execute(
-                update(Job)
-                .where(Job.id == job_id, Job.state == JobState.QUEUED)
-                .values(
-                    state=JobState.RUNNING,
-                    attempts=Job.attempts + 1,
-                    lease_until=t + self.lease_s,
-                    started_at=t,
-                    message="started",
-                )
-            ).rowcount
-        return job_id if claimed else None
+        return claim_next(self.catalog, self.lease_s)
 
     def _submit(self, job_id: int) -> None:
         """Hand a claimed job to the pool. The pool is swapped under the lock, also by
