@@ -416,6 +416,7 @@ class EmbeddedExecutor:
             job_id = self._claim_one()
             if job_id is None:
                 return
+            log.info("job %d claimed", job_id)
             try:
                 self._submit(job_id)
             except Exception:

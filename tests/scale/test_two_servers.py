@@ -1,0 +1,128 @@
+"""Two `vitamin-server serve` processes on one PostgreSQL catalog and one data root: an
+upload begun on one resumes on the other, and every job runs exactly once."""
+
+from __future__ import annotations
+
+import time
+
+import httpx
+import pytest
+from sqlalchemy import func, select
+
+from device.uploader import upload_pending
+from server.catalog import Catalog, Job
+from shared.manifest import read_manifest
+from shared.mcapio import file_sha256
+from synth.live import ServerProcess, make_session, mint_token, start_server
+
+TUS = {"Tus-Resumable": "1.0.0"}
+
+
+@pytest.fixture()
+def two_servers(postgres, tmp_path, monkeypatch):
+    url = postgres.new_database()
+    monkeypatch.setenv("VITAMIN_DATABASE_URL", url)  # mint_token's settings read it too
+    root = tmp_path / "shared-root"
+    tokens = {"user": mint_token(root, "user", "alice"),
+              "device": mint_token(root, "device", "pi-test")}  # fmt: skip
+    env = {"VITAMIN_DATABASE_URL": url, "VITAMIN_MIN_FREE_BYTES": "0"}
+    servers: list[ServerProcess] = []
+    try:
+        for name in ("a", "b"):
+            servers.append(start_server(root, env=env, log_path=tmp_path / f"server-{name}.log"))
+        yield servers, tokens, Catalog(url)
+    finally:
+        for srv in servers:
+            srv.stop()
+
+
+def _client(srv: ServerProcess, token: str) -> httpx.Client:
+    return httpx.Client(base_url=srv.url, headers={"Authorization": f"Bearer {token}"},
+                        timeout=60)  # fmt: skip
+
+
+def _status(c: httpx.Client, session_id: str) -> str:
+    return c.get(f"/api/v1/sessions/{session_id}").json()["status"]
+
+
+def _wait(predicate, what: str, timeout_s: float = 120.0):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if value := predicate():
+            return value
+        time.sleep(0.3)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def test_upload_begun_on_one_server_resumes_on_the_other(two_servers, tmp_path):
+    (a, b), tokens, _ = two_servers
+    session = make_session(tmp_path / "pi", segments=1, frames=20)
+    manifest = read_manifest(session)
+    seg = session / manifest.segments[0].file
+    data = seg.read_bytes()
+    half = len(data) // 2
+    with _client(a, tokens["device"]) as ca, _client(b, tokens["device"]) as cb:
+        json_body = {"Content-Type": "application/json"}
+        r = ca.put(f"/api/v1/sessions/{manifest.session_id}/manifest",
+                   content=manifest.model_dump_json(), headers=json_body)  # fmt: skip
+        assert r.status_code in (200, 201), r.text
+        r = ca.post("/api/v1/uploads", headers={**TUS, "Upload-Length": str(len(data)),
+                    "Upload-Metadata": _metadata(manifest.session_id, seg.name)})  # fmt: skip
+        assert r.status_code == 201, r.text
+        path = httpx.URL(r.headers["Location"]).path  # the same upload, on either server
+        patch = {**TUS, "Content-Type": "application/offset+octet-stream"}
+        r = ca.patch(path, headers={**patch, "Upload-Offset": "0"}, content=data[:half])
+        assert r.status_code == 204, r.text
+
+        r = cb.head(path, headers=TUS)  # server b knows the upload and its offset
+        assert (r.status_code, r.headers["Upload-Offset"]) == (200, str(half))
+        r = cb.patch(path, headers={**patch, "Upload-Offset": str(half)}, content=data[half:])
+        assert (r.status_code, r.headers["Upload-Offset"]) == (204, str(len(data)))
+
+        files = {
+            f["name"]: f for f in ca.get(f"/api/v1/sessions/{manifest.session_id}/files").json()
+        }
+        assert files[seg.name]["sha256"] == file_sha256(seg)
+    with _client(a, tokens["user"]) as user:
+        assert _wait(lambda: _status(user, manifest.session_id) == "verified", "verified")
+
+
+def _metadata(session_id: str, name: str) -> str:
+    import base64
+
+    enc = lambda v: base64.b64encode(v.encode()).decode()  # noqa: E731
+    return f"session_id {enc(session_id)},filename {enc(name)}"
+
+
+def test_each_job_runs_once_with_two_servers(two_servers, tmp_path):
+    (a, b), tokens, catalog = two_servers
+    ids = []
+    for i, srv in enumerate((a, b, a, b)):  # sessions arrive on both servers
+        pi = tmp_path / f"pi-{i}"
+        ids.append(read_manifest(make_session(pi, segments=1, frames=10, seed=i)).session_id)
+        assert not upload_pending(pi, srv.url, tokens["device"]).errors
+    with _client(a, tokens["user"]) as user:
+        _wait(lambda: all(_status(user, s) == "verified" for s in ids), "all verified")
+
+    def settled() -> list[Job] | None:
+        with catalog.session() as db:
+            jobs = db.scalars(select(Job)).all()
+        return jobs if all(j.state in ("done", "failed") for j in jobs) else None
+
+    jobs = _wait(settled, "every job finished")
+    assert {j.session_id for j in jobs if j.kind == "ingest"} == set(ids)
+    assert {j.attempts for j in jobs} == {1}, [(j.id, j.kind, j.attempts) for j in jobs]
+    with catalog.session() as db:  # no job queued twice for the same work
+        dup = db.execute(
+            select(Job.kind, Job.session_id, Job.params_json, func.count())
+            .group_by(Job.kind, Job.session_id, Job.params_json)
+            .having(func.count() > 1)
+        ).all()
+    assert dup == []
+    # each job was claimed by exactly one of the two servers, once
+    claims = [int(line.split("job ", 1)[1].split()[0])
+              for name in ("a", "b")
+              for line in (tmp_path / f"server-{name}.log").read_text().splitlines()
+              if line.endswith(" claimed")]  # fmt: skip
+    assert sorted(claims) == sorted(j.id for j in jobs)
+    catalog.dispose()
