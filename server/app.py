@@ -26,14 +26,24 @@ log = logging.getLogger(__name__)
 API_VERSION = "1"
 
 
+def _make_executor(settings: ServerSettings, catalog: Catalog, root: DataRoot) -> Executor:
+    if settings.executor == "ray":
+        from server.jobs_ray import RayExecutor  # the scale extra
+
+        return RayExecutor(
+            catalog, root, JOB_KINDS, settings.ray_address, lease_s=settings.job_lease_s
+        )
+    return EmbeddedExecutor(
+        catalog, root, JOB_KINDS, workers=settings.job_workers, lease_s=settings.job_lease_s
+    )
+
+
 def create_app(settings: ServerSettings | None = None, executor: Executor | None = None) -> FastAPI:
     settings = settings or ServerSettings()
     root = DataRoot(settings.data).init()
     catalog = Catalog(settings.resolved_database_url())
     version = catalog.migrate()
-    executor = executor or EmbeddedExecutor(
-        catalog, root, JOB_KINDS, workers=settings.job_workers, lease_s=settings.job_lease_s
-    )
+    executor = executor or _make_executor(settings, catalog, root)
     ctx = ServerContext(settings=settings, root=root, catalog=catalog, executor=executor)
 
     @asynccontextmanager

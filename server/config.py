@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Literal
 
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -24,6 +25,10 @@ class ServerSettings(BaseSettings):
     job_workers: int = Field(2, ge=1, le=64)
     job_lease_s: float = Field(60.0, gt=0)
     job_max_attempts: int = Field(3, ge=1)
+    executor: Literal["embedded", "ray"] = Field(
+        "embedded", description="where jobs run: a process pool here, or a Ray cluster"
+    )
+    ray_address: str = Field("auto", description="the Ray cluster: auto, host:port, ray://...")
     cookie_secure: bool = Field(False, description="mark the sign-in cookie Secure (HTTPS)")
 
     def resolved_database_url(self) -> str:

@@ -60,6 +60,11 @@ class JobKind:
     run: str
     follows: str | None = None  # the kind whose success for a session queues this one
     needs: tuple[str, ...] = ()  # file kinds (catalog.FileKind) the session must hold
+    # What one job needs of a node, for a cluster executor (server.jobs_ray): CPU cores,
+    # GPUs (asked for only where the cluster has any) and memory (0: not declared).
+    cpus: float = 1.0
+    gpus: float = 0.0
+    memory_mb: int = 0
 
 
 KindTable = Mapping[str, "str | JobKind"]  # a plain "module:function" is a kind that follows none

@@ -101,3 +101,24 @@ def database_url(request, tmp_path) -> str:
     if request.param == "sqlite":
         return f"sqlite:///{tmp_path / 'catalog.sqlite'}"
     return request.getfixturevalue("postgres").new_database()
+
+
+@pytest.fixture(scope="session")
+def ray_cluster() -> Iterator[str]:
+    """A local Ray instance with 2 CPUs on a temporary directory; its GCS address."""
+    ray = pytest.importorskip("ray", reason="the scale extra is not installed (.[scale])")
+    temp = Path(tempfile.mkdtemp(prefix="vitamin-ray-"))  # short: Ray's socket paths
+    here = str(Path(__file__).resolve().parent)  # rayhelpers.py, for the workers
+    path = os.pathsep.join(p for p in (here, os.environ.get("PYTHONPATH")) if p)
+    ray.init(
+        num_cpus=2,
+        _temp_dir=str(temp),
+        include_dashboard=False,
+        log_to_driver=False,
+        runtime_env={"env_vars": {"PYTHONPATH": path}},
+    )
+    try:
+        yield ray.get_runtime_context().gcs_address
+    finally:
+        ray.shutdown()
+        shutil.rmtree(temp, ignore_errors=True)

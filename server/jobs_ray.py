@@ -1,0 +1,105 @@
+"""The Ray executor: the embedded executor's queue, leases and retries, with each job run
+as a Ray task on a cluster instead of in a local process pool (the `scale` extra).
+
+The catalog stays the queue: this process claims a job (`server.jobs.claim_next`), then
+submits `server.jobs.work_on_job` as a task that asks for the kind's declared resources
+(`JobKind.cpus`, `gpus` where the cluster has GPUs, `memory_mb`). The task renews the
+lease and reports progress to the catalog as a pool worker does, so every node needs the
+catalog's URL reachable and the data root mounted at the same path (docs/deployment.md).
+Ray's own retries are off: a task whose worker died fails its future, the job's lease is
+released, and the reaper queues it again under `max_attempts`, as with the embedded one.
+"""
+
+from __future__ import annotations
+
+import logging
+from concurrent.futures import Future
+from typing import Any
+
+from server.catalog import Catalog, Job
+from server.jobs import EmbeddedExecutor, KindTable, job_kind, work_on_job
+from server.storage import DataRoot
+
+log = logging.getLogger(__name__)
+
+
+class RayExecutor(EmbeddedExecutor):
+    """Claims queued jobs from the catalog and runs each as a Ray task.
+
+    `address` is Ray's: "auto" (a cluster this node belongs to), "host:port" or
+    "ray://host:10001"; when Ray is already initialised in this process it is used as is.
+    At most `workers` jobs are in flight (default: the cluster's CPU count at start)."""
+
+    def __init__(
+        self,
+        catalog: Catalog,
+        root: DataRoot,
+        kinds: KindTable,
+        address: str = "auto",
+        workers: int | None = None,
+        lease_s: float = 60.0,
+        poll_s: float = 1.0,
+    ) -> None:
+        super().__init__(catalog, root, kinds, workers or 1, lease_s, poll_s)
+        self.address = address
+        self._fixed_workers = workers
+        self._refs: dict[int, Any] = {}
+        self._gpus = 0.0
+        self._owns_ray = False
+        self._remote = None
+
+    def start(self) -> None:
+        import ray
+
+        if not ray.is_initialized():
+            ray.init(address=self.address, log_to_driver=False)
+            self._owns_ray = True
+        resources = ray.cluster_resources()
+        self._gpus = resources.get("GPU", 0.0)
+        self.workers = self._fixed_workers or max(1, int(resources.get("CPU", 1)))
+        # Retries are the lease's (max_attempts), never Ray's.
+        self._remote = ray.remote(max_retries=0)(work_on_job)
+        log.info("ray executor: %d jobs in flight, %g GPUs", self.workers, self._gpus)
+        super().start()
+
+    def stop(self) -> None:
+        import ray
+
+        super().stop()  # releases the leases of jobs in flight: they are queued again
+        with self._lock:
+            refs, self._refs = list(self._refs.values()), {}
+        for ref in refs:
+            ray.cancel(ref, force=True)
+        if self._owns_ray:
+            ray.shutdown()
+
+    def task_options(self, kind_name: str) -> dict[str, Any]:
+        """The Ray resources a job of this kind asks for."""
+        kind = job_kind(self.kinds, kind_name)
+        options: dict[str, Any] = {"num_cpus": kind.cpus, "name": f"vitamin-{kind_name}"}
+        if kind.gpus and self._gpus:
+            options["num_gpus"] = kind.gpus
+        if kind.memory_mb:
+            options["memory"] = kind.memory_mb << 20
+        return options
+
+    def _submit(self, job_id: int) -> None:
+        with self.catalog.session() as db:
+            kind = db.get(Job, job_id).kind
+        args = (job_id, self.catalog.url, str(self.root.root), self.lease_s, self.kinds)
+        ref = self._remote.options(**self.task_options(kind)).remote(*args)
+        future: Future = ref.future()
+        with self._lock:
+            self._inflight[job_id] = future
+            self._refs[job_id] = ref
+        future.add_done_callback(lambda f, j=job_id: self._task_done(j, f))
+
+    def _task_done(self, job_id: int, future: Future) -> None:
+        with self._lock:
+            self._refs.pop(job_id, None)
+        if not future.cancelled() and future.exception() is not None:  # the worker died
+            log.info("job %d: ray task ended abnormally: %s", job_id, future.exception())
+        self._done(job_id, future)
+
+
+__all__ = ["RayExecutor"]
