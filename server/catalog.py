@@ -6,6 +6,7 @@ newer server opens an older data root and brings it up to date.
 
 from __future__ import annotations
 
+import fcntl
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -21,6 +22,7 @@ from sqlalchemy import (
     UniqueConstraint,
     create_engine,
     event,
+    text,
 )
 from sqlalchemy.engine import Engine
 from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, sessionmaker
@@ -156,6 +158,9 @@ def _sqlite_pragmas(dbapi_conn, _record) -> None:
     cur.close()
 
 
+MIGRATION_LOCK_KEY = 0x56_49_54_41  # "VITA": the advisory lock held while migrating
+
+
 class Catalog:
     """An engine plus a session factory; `migrate()` before first use."""
 
@@ -165,9 +170,25 @@ class Catalog:
         self._factory = sessionmaker(self.engine, expire_on_commit=False)
 
     def migrate(self) -> int:
+        """Bring the catalog up to date. Several servers (or a server and the CLI) may open
+        it at once: one migrates while the others wait, then find the work done. PostgreSQL
+        holds a session-level advisory lock for that; an SQLite file a lock file beside it."""
         from server.migrations import migrate
 
-        return migrate(self.engine)
+        if self.engine.dialect.name == "postgresql":
+            with self.engine.connect() as conn:
+                conn.execute(text("SELECT pg_advisory_lock(:k)"), {"k": MIGRATION_LOCK_KEY})
+                try:
+                    return migrate(self.engine)
+                finally:
+                    conn.execute(text("SELECT pg_advisory_unlock(:k)"), {"k": MIGRATION_LOCK_KEY})
+                    conn.commit()
+        database = self.engine.url.database
+        if self.engine.dialect.name != "sqlite" or not database or database == ":memory:":
+            return migrate(self.engine)
+        with open(f"{database}.migrate-lock", "a") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            return migrate(self.engine)
 
     @contextmanager
     def session(self) -> Iterator[Session]:

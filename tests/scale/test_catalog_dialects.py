@@ -48,6 +48,29 @@ def test_v1_catalog_is_upgraded_keeping_its_rows(database_url):
     new.dispose()
 
 
+def test_servers_starting_together_migrate_once(database_url):
+    """Three servers open an empty catalog at the same moment: one migrates, all agree."""
+    catalogs = [Catalog(database_url) for _ in range(3)]
+    start = threading.Barrier(len(catalogs))
+    versions: list[int] = []
+
+    def open_catalog(catalog: Catalog) -> None:
+        start.wait()
+        versions.append(catalog.migrate())
+
+    threads = [threading.Thread(target=open_catalog, args=(c,)) for c in catalogs]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=120)
+    assert versions == [LATEST] * len(catalogs)
+    with catalogs[0].engine.connect() as conn:
+        recorded = conn.execute(text("SELECT version FROM schema_version ORDER BY version"))
+        assert [v for (v,) in recorded] == list(range(1, LATEST + 1))
+    for c in catalogs:
+        c.dispose()
+
+
 @pytest.fixture()
 def executor_on(database_url, tmp_path, monkeypatch):
     monkeypatch.syspath_prepend(str(HELPERS))  # spawned workers inherit sys.path
