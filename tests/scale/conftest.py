@@ -103,7 +103,7 @@ def database_url(request, tmp_path) -> str:
     return request.getfixturevalue("postgres").new_database()
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")  # Ray's processes go when the module's tests are done
 def ray_cluster() -> Iterator[str]:
     """A local Ray instance with 2 CPUs on a temporary directory; its GCS address."""
     ray = pytest.importorskip("ray", reason="the scale extra is not installed (.[scale])")
