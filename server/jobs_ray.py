@@ -13,7 +13,11 @@ released, and the reaper queues it again under `max_attempts`, as with the embed
 from __future__ import annotations
 
 import logging
+import signal
+import threading
+from collections.abc import Iterator
 from concurrent.futures import Future
+from contextlib import contextmanager
 from typing import Any
 
 from server.catalog import Catalog, Job
@@ -21,6 +25,21 @@ from server.jobs import EmbeddedExecutor, KindTable, job_kind, work_on_job
 from server.storage import DataRoot
 
 log = logging.getLogger(__name__)
+
+
+@contextmanager
+def _signal_handlers_kept() -> Iterator[None]:
+    """`ray.init` replaces SIGTERM's handler with one that exits at once; the server's own
+    (uvicorn's graceful stop, which stops the executor and releases its leases) must stay."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    kept = {sig: signal.getsignal(sig) for sig in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        yield
+    finally:
+        for sig, handler in kept.items():
+            signal.signal(sig, handler)
 
 
 class RayExecutor(EmbeddedExecutor):
@@ -52,7 +71,8 @@ class RayExecutor(EmbeddedExecutor):
         import ray
 
         if not ray.is_initialized():
-            ray.init(address=self.address, log_to_driver=False)
+            with _signal_handlers_kept():
+                ray.init(address=self.address, log_to_driver=False)
             self._owns_ray = True
         resources = ray.cluster_resources()
         self._gpus = resources.get("GPU", 0.0)

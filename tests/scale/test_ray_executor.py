@@ -10,12 +10,13 @@ import time
 import httpx
 import pytest
 
-from device.uploader import upload_pending
 from server.catalog import Catalog, Job
+from server.config import ServerSettings
+from server.importer import import_session
 from server.jobs import JobKind, enqueue
 from server.storage import DataRoot
-from shared.manifest import read_manifest
-from synth.live import make_session, mint_token, start_server
+from synth.gopro_session import SessionSpec, generate_session
+from synth.live import mint_token, start_server
 
 KINDS = {
     "where": "rayhelpers:where",
@@ -83,30 +84,33 @@ def test_declared_resources_become_task_options(ray_executor):
         "num_cpus": 2, "name": "vitamin-train_like", "memory": 256 << 20}  # fmt: skip
 
 
-def test_server_on_ray_ingests_an_uploaded_session(ray_cluster, tmp_path):
+def test_server_on_ray_verifies_and_processes_a_session(ray_cluster, tmp_path):
+    """A server with VITAMIN_EXECUTOR=ray: a synthetic GoPro session imported into its data
+    root is ingested and processed (align, cut, measure) by Ray tasks."""
+    spec = SessionSpec(duration_s=20, phase_s=6, episodes=((8.0, 12.0),))
+    synthetic = generate_session(tmp_path / "card", spec)
+    raw = synthetic.session_dir / "raw"
     root = tmp_path / "server-data"
-    user, device = mint_token(root, "user", "alice"), mint_token(root, "device", "pi-test")
-    env = {"VITAMIN_EXECUTOR": "ray", "VITAMIN_RAY_ADDRESS": ray_cluster,
-           "VITAMIN_MIN_FREE_BYTES": "0"}  # fmt: skip
+    user = mint_token(root, "user", "alice")
+    env = {"VITAMIN_EXECUTOR": "ray", "VITAMIN_RAY_ADDRESS": ray_cluster}
     log = tmp_path / "server.log"
     srv = start_server(root, env=env, log_path=log)
     try:
-        session = make_session(tmp_path / "pi", segments=2, frames=10)
-        sid = read_manifest(session).session_id
-        assert not upload_pending(tmp_path / "pi", srv.url, device).errors
-        catalog = Catalog(f"sqlite:///{root.resolve() / 'catalog.sqlite'}")
+        import_session(ServerSettings(data=root), raw, sorted((raw / "gopro").glob("*.MP4")))
+        sid = synthetic.session_dir.name
+        headers = {"Authorization": f"Bearer {user}"}
 
-        def ingest_ended() -> Job | None:
-            with catalog.session() as s:
-                job = s.query(Job).filter_by(kind="ingest", session_id=sid).first()
-            return job if job is not None and job.state in ("done", "failed") else None
+        def processed() -> dict | None:
+            view = httpx.get(f"{srv.url}/api/v1/sessions/{sid}", headers=headers).json()
+            jobs = {j["kind"]: j for j in view["jobs"]}
+            ended = jobs.get("process", {}).get("state") in ("done", "failed")
+            return (view, jobs) if ended else None
 
-        ingest = _until(ingest_ended, 120)
-        catalog.dispose()
-        assert (ingest.state, ingest.attempts) == ("done", 1), ingest.error
-        r = httpx.get(f"{srv.url}/api/v1/sessions/{sid}",
-                      headers={"Authorization": f"Bearer {user}"})  # fmt: skip
-        assert r.json()["status"] == "verified"
+        view, jobs = _until(processed, 240)
+        assert view["status"] == "verified" and jobs["ingest"]["state"] == "done"
+        assert jobs["process"]["state"] == "done", jobs["process"]["message"]
+        assert (root / "sessions" / sid / "derived" / "sync.json").is_file()
     finally:
         srv.stop()
-    assert "ray executor: 2 jobs in flight" in log.read_text()
+    text = log.read_text()
+    assert "ray executor: 2 jobs in flight" in text and "Traceback" not in text
