@@ -14,10 +14,10 @@ JOB_KINDS: KindTable = {
     "ingest": "server.pipeline.ingest:run_job",
     "process": JobKind("server.job_kinds:run_process", follows="ingest", needs=(FileKind.GOPRO,)),
     "export": "server.exports.jobs:run_export_job",
-    "dataset": JobKind(
-        "server.exports.jobs:run_dataset_job", follows="process"
-    ),  # grow named datasets
-    "train": "server.trainers.runs:run_job",
+    # named datasets grow with every processed session that matches them
+    "dataset": JobKind("server.exports.jobs:run_dataset_job", follows="process"),
+    # a GPU where the cluster has one (server.jobs_ray); the embedded executor ignores it
+    "train": JobKind("server.trainers.runs:run_job", cpus=2, gpus=1),
 }
 
 

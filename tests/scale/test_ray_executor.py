@@ -1,0 +1,116 @@
+"""The Ray executor on a local Ray instance: jobs run as Ray tasks with the embedded
+executor's progress, failure and retry semantics, and a server configured for Ray ingests
+an uploaded session there."""
+
+from __future__ import annotations
+
+import os
+import time
+
+import httpx
+import pytest
+
+from server.catalog import Catalog, Job
+from server.config import ServerSettings
+from server.importer import import_session
+from server.jobs import JobKind, enqueue
+from server.storage import DataRoot
+from synth.gopro_session import SessionSpec, generate_session
+from synth.live import mint_token, start_server
+
+KINDS = {
+    "where": "rayhelpers:where",
+    "fails": "rayhelpers:fails",
+    "crash_once": "rayhelpers:crash_once",
+    "train_like": JobKind("rayhelpers:where", cpus=2, gpus=1, memory_mb=256),
+}
+
+
+@pytest.fixture()
+def ray_executor(ray_cluster, tmp_path):
+    from server.jobs_ray import RayExecutor
+
+    catalog = Catalog(f"sqlite:///{tmp_path / 'catalog.sqlite'}")
+    catalog.migrate()
+    executor = RayExecutor(catalog, DataRoot(tmp_path).init(), KINDS, lease_s=5.0, poll_s=0.2)
+    executor.start()
+    yield catalog, executor
+    executor.stop()
+    catalog.dispose()
+
+
+def _wait_final(catalog: Catalog, job_id: int, timeout_s: float = 120.0) -> Job:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        with catalog.session() as s:
+            job = s.get(Job, job_id)
+            if job.state in ("done", "failed"):
+                return job
+        time.sleep(0.2)
+    raise AssertionError(f"job {job_id} did not finish")
+
+
+def _until(predicate, timeout_s: float):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if value := predicate():
+            return value
+        time.sleep(0.3)
+    raise AssertionError("timed out")
+
+
+def _queue(catalog: Catalog, kind: str) -> int:
+    with catalog.session() as s:
+        return enqueue(s, kind, None).id
+
+
+def test_jobs_run_as_ray_tasks_fail_and_retry(ray_executor):
+    catalog, executor = ray_executor
+    assert executor.workers == 2  # the cluster's CPUs
+    where = _wait_final(catalog, _queue(catalog, "where"))
+    assert where.state == "done" and where.progress == 1.0 and where.attempts == 1
+    assert where.message.startswith("ray task ") and f"pid {os.getpid()}" not in where.message
+    fails = _wait_final(catalog, _queue(catalog, "fails"))
+    assert (fails.state, fails.attempts, fails.error) == ("failed", 1, "ValueError: bad input")
+    crash = _wait_final(catalog, _queue(catalog, "crash_once"))  # the Ray worker dies once
+    assert (crash.state, crash.message, crash.attempts) == ("done", "survived", 2)
+
+
+def test_declared_resources_become_task_options(ray_executor):
+    _, executor = ray_executor
+    assert executor.task_options("where") == {"num_cpus": 1.0, "name": "vitamin-where"}
+    # no GPU on this cluster: a GPU kind still runs, on CPUs, with its memory declared
+    assert executor.task_options("train_like") == {
+        "num_cpus": 2, "name": "vitamin-train_like", "memory": 256 << 20}  # fmt: skip
+
+
+def test_server_on_ray_verifies_and_processes_a_session(ray_cluster, tmp_path):
+    """A server with VITAMIN_EXECUTOR=ray: a synthetic GoPro session imported into its data
+    root is ingested and processed (align, cut, measure) by Ray tasks."""
+    spec = SessionSpec(duration_s=20, phase_s=6, episodes=((8.0, 12.0),))
+    synthetic = generate_session(tmp_path / "card", spec)
+    raw = synthetic.session_dir / "raw"
+    root = tmp_path / "server-data"
+    user = mint_token(root, "user", "alice")
+    env = {"VITAMIN_EXECUTOR": "ray", "VITAMIN_RAY_ADDRESS": ray_cluster}
+    log = tmp_path / "server.log"
+    srv = start_server(root, env=env, log_path=log)
+    try:
+        import_session(ServerSettings(data=root), raw, sorted((raw / "gopro").glob("*.MP4")))
+        sid = synthetic.session_dir.name
+        headers = {"Authorization": f"Bearer {user}"}
+
+        def processed() -> dict | None:
+            view = httpx.get(f"{srv.url}/api/v1/sessions/{sid}", headers=headers).json()
+            jobs = {j["kind"]: j for j in view["jobs"]}
+            ended = jobs.get("process", {}).get("state") in ("done", "failed")
+            return (view, jobs) if ended else None
+
+        view, jobs = _until(processed, 240)
+        assert view["status"] == "verified" and jobs["ingest"]["state"] == "done"
+        assert jobs["process"]["state"] == "done", jobs["process"]["message"]
+        assert (root / "sessions" / sid / "derived" / "sync.json").is_file()
+    finally:
+        srv.stop()
+    text = log.read_text()
+    assert "ray executor: 2 jobs in flight" in text and "Traceback" not in text
