@@ -26,24 +26,11 @@ from scipy.spatial.transform import Rotation
 
 from server.pipeline import derived
 from server.pipeline.process import process_session
+from server.pipeline.trajectory import COLUMNS
 from server.pipeline.video import frame_times, probe_chapters, session_gopro_files
 from shared.manifest import write_atomic
 from synth.gopro_session import SessionSpec, SyntheticSession, generate_session
 
-TRAJECTORY_COLUMNS = [
-    "frame_idx",
-    "timestamp",
-    "state",
-    "is_lost",
-    "is_keyframe",
-    "x",
-    "y",
-    "z",
-    "q_x",
-    "q_y",
-    "q_z",
-    "q_w",
-]
 EXPORT_SPEC = SessionSpec(
     seed=21,
     duration_s=30.0,
@@ -181,7 +168,7 @@ def _write_trajectory(session: ProcessedSession, lost: set[int]) -> None:
     quat = Rotation.from_rotvec(rotvec).as_quat()  # x, y, z, w
     out = io.StringIO()
     writer = csv.writer(out, lineterminator="\n")
-    writer.writerow(TRAJECTORY_COLUMNS)
+    writer.writerow(COLUMNS)
     for i in range(len(t)):
         is_lost = i in lost
         p = (0.0, 0.0, 0.0) if is_lost else pos[i]

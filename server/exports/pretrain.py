@@ -53,5 +53,5 @@ FORMAT = ExportFormat(
     is_file=True,
     suffix=".zarr.zip",
     write=write_pretrain,
-    train_hint="tactile pre-training: give <path> to the pre-training trainer (server/trainers/)",
+    train_hint="ViTaMIn tactile pre-training: vitamin-server train pretrain --dataset <path>",
 )

@@ -17,12 +17,10 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from server.pipeline.trajectory import COLUMNS
 from shared.manifest import write_atomic
 
-CSV_COLUMNS = (
-    "frame_idx", "timestamp", "state", "is_lost", "is_keyframe",
-    "x", "y", "z", "q_x", "q_y", "q_z", "q_w",
-)  # fmt: skip
+CSV_COLUMNS = COLUMNS  # UMI's camera_trajectory.csv (server.pipeline.trajectory reads it)
 STATE_OK = 2  # ORB-SLAM3's Tracking::eTrackingState: OK = 2, RECENTLY_LOST = 3, LOST = 4
 STATE_LOST = 4
 
