@@ -82,15 +82,22 @@ def revoke_token(catalog: Catalog, token_id: str) -> TokenInfo:
         return TokenInfo.model_validate(row, from_attributes=True)
 
 
-def verify_token(catalog: Catalog, token: str) -> Principal | None:
+def split_token(token: str) -> tuple[str, str] | None:
+    """`vtm_<id>_<secret>` -> (id, secret); None when it is not a token. The secret may hold `_`."""
     m = _TOKEN_RE.match(token)
-    if m is None:
+    return (m[1], m[2]) if m else None
+
+
+def verify_token(catalog: Catalog, token: str) -> Principal | None:
+    parts = split_token(token)
+    if parts is None:
         return None
+    token_id, secret = parts
     with catalog.session() as s:
-        row = s.get(Token, m[1])
+        row = s.get(Token, token_id)
         if row is None or row.revoked_at is not None:
             return None
-        if not hmac.compare_digest(row.secret_sha256, _digest(m[2])):
+        if not hmac.compare_digest(row.secret_sha256, _digest(secret)):
             return None
         return Principal(row.id, row.kind, row.name)  # type: ignore[arg-type]
 

@@ -7,7 +7,7 @@ import subprocess
 import sys
 
 from server.catalog import Catalog, Token
-from server.security import create_token, verify_token
+from server.security import create_token, split_token, verify_token
 from synth.live import make_session
 
 
@@ -16,7 +16,7 @@ def test_only_token_hashes_are_stored(tmp_path):
     catalog = Catalog(f"sqlite:///{db}")
     catalog.migrate()
     token = create_token(catalog, "device", "pi-a")
-    secret = token.rsplit("_", 1)[1]
+    _, secret = split_token(token)
     catalog.dispose()
     blob = b"".join(p.read_bytes() for p in tmp_path.glob("c.sqlite*"))
     assert secret.encode() not in blob
@@ -102,12 +102,12 @@ def test_cli_sync_video(tmp_path):
 def test_cli_revoked_token_is_refused_by_the_running_server(server, tmp_path):
     with server.client(server.other_token) as c:
         assert c.get("/api/v1/whoami").status_code == 200
-    token_id = server.other_token.split("_")[1]
+    token_id, secret = split_token(server.other_token)
     listed = _cli("token", "list", data=server.proc.data_root)
     assert listed.returncode == 0, listed.stderr
     line = next(ln for ln in listed.stdout.splitlines() if ln.startswith(token_id))
     assert "pi-other" in line and "active" in line
-    assert server.other_token.rsplit("_", 1)[1] not in listed.stdout  # no secret shown
+    assert secret not in listed.stdout  # no secret shown
 
     r = _cli("token", "revoke", token_id, data=server.proc.data_root)
     assert r.returncode == 0 and "revoked device token" in r.stdout, r.stderr
