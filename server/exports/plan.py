@@ -9,7 +9,6 @@ episode is cut at its SLAM-lost frames into tracked runs, and runs shorter than
 
 from __future__ import annotations
 
-import csv
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -21,6 +20,7 @@ from scipy.spatial.transform import Rotation
 from server.exports.errors import ExportError
 from server.exports.spec import EpisodeChoice, ExportFormat, ExportOptions
 from server.pipeline import derived
+from server.pipeline import trajectory as camera_trajectory
 from server.pipeline.episodes import EpisodeRecord
 from server.pipeline.sync import SyncResult
 from server.pipeline.video import Chapter, probe_chapters, session_gopro_files
@@ -142,24 +142,12 @@ def _json_or_none(path: Path) -> dict | None:
 
 
 def read_trajectory(path: Path) -> Trajectory:
-    """UMI's camera_trajectory.csv: rows by frame_idx; missing rows count as lost."""
-    with open(path, newline="") as f:
-        rows = list(csv.DictReader(f))
-    if not rows:
+    """UMI's camera_trajectory.csv (`server.pipeline.trajectory`) by frame index; frames
+    without a row count as lost."""
+    t = camera_trajectory.read_trajectory(path).dense()
+    if not len(t):
         raise ExportError(f"{path.name} holds no poses")
-    idx = np.array([int(r["frame_idx"]) for r in rows])
-    n = int(idx.max()) + 1
-    tracked = np.zeros(n, bool)
-    position = np.zeros((n, 3))
-    quat = np.tile([0.0, 0.0, 0.0, 1.0], (n, 1))
-    lost = np.array([r["is_lost"].strip().lower() in ("true", "1") for r in rows])
-    tracked[idx] = ~lost
-    position[idx] = [[float(r[k]) for k in ("x", "y", "z")] for r in rows]
-    q = np.array([[float(r[k]) for k in ("q_x", "q_y", "q_z", "q_w")] for r in rows])
-    norm = np.linalg.norm(q, axis=1)
-    tracked[idx] &= norm > 0.5  # a lost row carries a zero quaternion
-    quat[idx[norm > 0.5]] = q[norm > 0.5] / norm[norm > 0.5, None]
-    return Trajectory(tracked, position, quat)
+    return Trajectory(t.tracked, t.xyz, t.quat_xyzw)
 
 
 def _detected_widths(path: Path) -> tuple[np.ndarray, np.ndarray]:

@@ -5,19 +5,28 @@ in preintegration), so it never runs in the server or a job worker: `runner` sta
 module with the working directory set to a work folder, where it writes `result.npz`
 (per fed frame: index, time, tracking state, online camera-to-world pose, tag sightings),
 ORB-SLAM3's saved trajectories (`trajectory.txt`, `keyframes.txt`, EuRoC format) and the
-atlas (`map_atlas.osa`). It prints `PROGRESS done total` lines on stdout.
+atlas (`map_atlas.osa`, when the settings ask for it). It prints `PROGRESS done total`
+lines on stdout. Decoding, masking and the tag search run in a thread ahead of the
+tracking loop (`_threaded`): PyAV, OpenCV and ORB-SLAM3's track call release the GIL.
 """
 
 from __future__ import annotations
 
 import io
+import json
+import queue
+import resource
 import sys
+import threading
 import time
 from pathlib import Path
 
 import cv2
 import numpy as np
 from pydantic import BaseModel
+
+from server.pipeline.slam.masks import paint
+from server.pipeline.slam.tag import TagDetector, tag_pose
 
 RESULT = "result.npz"
 SAVED_TRAJECTORY = "trajectory.txt"
@@ -63,53 +72,120 @@ def _frames(job: ChildJob, times: np.ndarray, chapters):
             yield i, float(times[i]), gray
 
 
+class _Clock:
+    """Seconds spent per phase: wall and the CPU time of the thread that ran it."""
+
+    def __init__(self) -> None:
+        self.wall: dict[str, float] = {}
+        self.cpu: dict[str, float] = {}
+
+    def add(self, name: str, wall0: float, cpu0: float) -> None:
+        self.wall[name] = self.wall.get(name, 0.0) + time.perf_counter() - wall0
+        self.cpu[name] = self.cpu.get(name, 0.0) + time.thread_time() - cpu0
+
+
+def _prepared(job: ChildJob, times, chapters, cam, mask, det, clock: _Clock):
+    """(index, time, painted frame, T_cam_tag or None) per wanted frame: the work done
+    before ORB-SLAM3 sees a frame (decode, resize, masks, tag detection)."""
+    frames = _frames(job, times, chapters)
+    k = 0
+    while True:
+        w0, c0 = time.perf_counter(), time.thread_time()
+        item = next(frames, None)
+        clock.add("decode", w0, c0)
+        if item is None:
+            return
+        i, t, gray = item
+        w0, c0 = time.perf_counter(), time.thread_time()
+        painted = np.ascontiguousarray(paint(gray, mask))
+        clock.add("paint", w0, c0)
+        T = None
+        if k % job.tag_every == 0:
+            w0, c0 = time.perf_counter(), time.thread_time()
+            T = tag_pose(gray, det, job.tag_id, job.tag_m, cam)
+            clock.add("tag", w0, c0)
+        k += 1
+        yield i, t, painted, T
+
+
+def _threaded(gen, depth: int = 8):
+    """`gen` run ahead in a thread (PyAV, OpenCV and ORB-SLAM3 release the GIL)."""
+    q: queue.Queue = queue.Queue(maxsize=depth)
+    done = object()
+    failure: list[BaseException] = []
+
+    def produce() -> None:
+        try:
+            for item in gen:
+                q.put(item)
+        except BaseException as exc:  # handed to the consumer
+            failure.append(exc)
+        finally:
+            q.put(done)
+
+    threading.Thread(target=produce, daemon=True).start()
+    while (item := q.get()) is not done:
+        yield item
+    if failure:
+        raise failure[0]
+
+
 def run(job: ChildJob) -> None:
     import pyorbslam3 as pos
 
     from server.pipeline.gripper import fisheye_for
     from server.pipeline.slam.imu import load_imu, samples_between
-    from server.pipeline.slam.masks import mask_for, paint
-    from server.pipeline.slam.tag import detector, tag_pose
+    from server.pipeline.slam.masks import mask_for
     from server.pipeline.video import frame_times, probe_chapters
 
     chapters = probe_chapters([Path(v) for v in job.videos])
     times = frame_times(chapters)
     cam = fisheye_for(job.intrinsics, job.size)
     mask = mask_for(cam, **job.mask)
-    det = detector(job.tag_dictionary)
+    det = TagDetector(job.tag_dictionary)
     imu = load_imu(Path(job.imu_npz)) if job.inertial and job.imu_npz else None
     sensor = pos.Sensor.IMU_MONOCULAR if imu is not None else pos.Sensor.MONOCULAR
     slam = pos.Slam(job.vocabulary, job.settings, sensor)
     n = len(job.frames)
+    clock = _Clock()
     loop_start = time.monotonic()
+    cpu_start = _process_cpu()
     idx, ts, states, poses, tag_idx, tag_T = [], [], [], [], [], []
     prev_t = None
-    for k, (i, t, gray) in enumerate(_frames(job, times, chapters)):
+    frames = _threaded(_prepared(job, times, chapters, cam, mask, det, clock))
+    w0, c0 = time.perf_counter(), time.thread_time()
+    for k, (i, t, painted, T) in enumerate(frames):
+        clock.add("wait", w0, c0)
         samples = None
         if imu is not None:
             samples = samples_between(imu, prev_t if prev_t is not None else t - 0.02, t)
-        r = slam.track_monocular(np.ascontiguousarray(paint(gray, mask)), t, imu=samples)
+        w0, c0 = time.perf_counter(), time.thread_time()
+        r = slam.track_monocular(painted, t, imu=samples)
+        clock.add("track", w0, c0)
         prev_t = t
         idx.append(i)
         ts.append(t)
         states.append(int(r.state))
         poses.append(r.pose_wc if r.pose_valid else np.full((4, 4), np.nan))
-        if k % job.tag_every == 0:
-            T = tag_pose(gray, det, job.tag_id, job.tag_m, cam)
-            if T is not None:
-                tag_idx.append(i)
-                tag_T.append(T)
+        if T is not None:
+            tag_idx.append(i)
+            tag_T.append(T)
         if k % 20 == 0:
             print(f"PROGRESS {k} {n}", flush=True)
+        w0, c0 = time.perf_counter(), time.thread_time()
     loop_s = time.monotonic() - loop_start
+    cpu_s = _process_cpu() - cpu_start
     # ORB-SLAM3 sometimes dies while saving the atlas in shutdown(): save the trajectories
     # and the per-frame results first (once local mapping has settled), then shut down.
     time.sleep(1.0)
-    try:
-        slam.save_trajectory_euroc(SAVED_TRAJECTORY)
-        slam.save_keyframe_trajectory_euroc(SAVED_KEYFRAMES)
-    except RuntimeError:  # no map with keyframes (nothing tracked): every frame is lost
-        Path(SAVED_TRAJECTORY).unlink(missing_ok=True)
+    # with no keyframe in any map ORB-SLAM3's savers read an unset map pointer: a
+    # RuntimeError at best, SIGSEGV at worst; nothing was tracked, every frame is lost
+    if any(s in (2, 5) for s in states):  # OK, OK_KLT
+        try:
+            slam.save_trajectory_euroc(SAVED_TRAJECTORY)
+            slam.save_keyframe_trajectory_euroc(SAVED_KEYFRAMES)
+        except RuntimeError:
+            Path(SAVED_TRAJECTORY).unlink(missing_ok=True)
     buf = io.BytesIO()
     np.savez(
         buf,
@@ -121,12 +197,20 @@ def run(job: ChildJob) -> None:
         T_cam_tag=np.asarray(tag_T, np.float64).reshape(-1, 4, 4),
         inertial=np.asarray(imu is not None),
         loop_s=np.asarray(loop_s),
+        timing=np.asarray(
+            json.dumps({"wall": clock.wall, "cpu": clock.cpu, "process_cpu": cpu_s, "loop": loop_s})
+        ),
     )
     Path(RESULT + ".part").write_bytes(buf.getvalue())
     Path(RESULT + ".part").replace(RESULT)
     print(TRACKED_MARK, flush=True)
     slam.shutdown()  # saves the atlas
     print(f"PROGRESS {n} {n}", flush=True)
+
+
+def _process_cpu() -> float:
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
 
 
 def main() -> None:

@@ -26,7 +26,12 @@ class SlamConfigError(ValueError):
 
 class SlamConfig(BaseModel):
     settings: SlamSettings = SlamSettings()
-    frame_step: int = Field(1, ge=1, description="track every n-th frame (1: all)")
+    frame_step: int = Field(
+        2,
+        ge=1,
+        description="hand ORB-SLAM3 every n-th frame (1: all, as UMI); the poses of the frames "
+        "between are interpolated (docs/slam.md: half the CPU time, the same ATE at 59.94 fps)",
+    )
     sync_margin_s: float = Field(0.3, description="also skip this long around sync phases")
     mask_mirror: bool = True
     mask_gripper: bool = True
@@ -42,6 +47,11 @@ class SlamConfig(BaseModel):
         (0.0, 0.086, 0.21965),
         description="TCP in camera axes: UMI's cam_to_center_height 0.086 m, tip offset "
         "0.01465 m (GoPro mount) + 0.205 m (TCP offset)",
+    )
+    save_atlas: bool = Field(
+        False,
+        description="have ORB-SLAM3 write its atlas (map_atlas.osa) at shutdown; nothing in "
+        "the pipeline reads it, and ORB-SLAM3 often dies with SIGSEGV writing it",
     )
     timeout_s: float = 3600.0
 

@@ -53,16 +53,15 @@ from server.pipeline.slam.summary import EpisodeSlam, ScaleSource, SlamSummary
 from server.pipeline.slam.tag import fit_tag_frame
 from server.pipeline.slam.trajectory import (
     STATE_OK,
-    Trajectory,
-    TrajectoryError,
     from_tum,
+    interpolate_skipped,
     read_tum,
-    read_umi_csv,
     write_trajectory,
 )
 from server.pipeline.slam.vocab import VocabularyError, check_vocabulary
 from server.pipeline.stage import StageContext, StageRefused, StageSkipped
 from server.pipeline.sync import SyncResult
+from server.pipeline.trajectory import Trajectory, TrajectoryError, read_trajectory
 from server.pipeline.video import VideoError, frame_times, probe_chapters, session_gopro_files
 from shared.manifest import write_atomic
 
@@ -70,7 +69,7 @@ USER_CSV = "camera_trajectory.csv"
 USER_TUM = ("camera_trajectory.tum", "camera_trajectory.txt")
 USER_SETTINGS = "orbslam3.yaml"  # a user's own ORB-SLAM3 settings, used instead of ours
 TRACKED_STATES = (STATE_OK, 5)  # OK, OK_KLT
-NOT_FED = -1  # state of frames SLAM never saw (sync phases, frame_step)
+NOT_FED = -1  # state of frames SLAM never saw (sync phases; frame_step when not interpolated)
 
 
 def slam_inputs(ctx: StageContext) -> list[Path]:
@@ -128,7 +127,7 @@ def _episodes(derived: Path) -> list[EpisodeRecord]:
 def _user_trajectory(slam_raw: Path, times: np.ndarray) -> tuple[Trajectory, str] | None:
     try:
         if (slam_raw / USER_CSV).exists():
-            return read_umi_csv(slam_raw / USER_CSV), USER_CSV
+            return read_trajectory(slam_raw / USER_CSV), USER_CSV
         for name in USER_TUM:
             if (slam_raw / name).exists():
                 return from_tum(read_tum(slam_raw / name), times), name
@@ -243,6 +242,11 @@ def _run_orbslam3(ctx, chapters, times, episodes, t0):
     summary.map_resets = _map_resets(result["state"])
     loop_s = float(result.get("loop_s", tracking_s))
     summary.tracking_fps = len(fed) / loop_s if loop_s > 0 else None
+    if "timing" in result:
+        t = json.loads(str(result["timing"]))
+        summary.timing = {f"{k}_wall_s": v for k, v in t["wall"].items()}
+        summary.timing |= {f"{k}_cpu_s": v for k, v in t["cpu"].items()}
+        summary.timing |= {"process_cpu_s": t["process_cpu"], "loop_s": t["loop"]}
     summary.tag_sightings, summary.tag_rms_m, summary.tag_scale = tag
     if (work / f"{ATLAS_NAME}.osa").exists():
         (work / f"{ATLAS_NAME}.osa").replace(ctx.derived / SLAM_ATLAS)
@@ -257,12 +261,14 @@ def _settings_file(ctx, cfg: SlamConfig, intrinsics: dict, imu, work: Path) -> P
         if not text.startswith("%YAML:1.0"):
             raise StageRefused(f"raw/slam/{USER_SETTINGS}: must start with %YAML:1.0")
         return user
+    # ORB-SLAM3 spaces keyframes by Camera.fps: the rate of the frames it is handed
+    fed = cfg.settings.model_copy(update={"fps": max(1, round(cfg.settings.fps / cfg.frame_step))})
     return write_settings(
         work / "settings.yaml",
         intrinsics,
-        cfg.settings,
+        fed,
         imu_rate_hz=imu_rate(imu) if imu is not None else None,
-        save_atlas=ATLAS_NAME,
+        save_atlas=ATLAS_NAME if cfg.save_atlas else None,
     )
 
 
@@ -291,6 +297,8 @@ def _assemble(work: Path, times: np.ndarray, inertial: bool, cfg: SlamConfig):
     tracked = np.isin(state, TRACKED_STATES) & np.isfinite(T).all(axis=(1, 2))
     T[~tracked] = np.nan
     traj = Trajectory(np.arange(n), times.copy(), state, ~tracked, keyframe & tracked, T)
+    if cfg.frame_step > 1:
+        traj = interpolate_skipped(traj, state == NOT_FED, cfg.frame_step)
     return traj, result
 
 

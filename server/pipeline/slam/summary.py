@@ -38,5 +38,10 @@ class SlamSummary(BaseModel):
     tracking_fps: float | None = Field(
         None, description="frames/s of the decode + track loop (vocabulary load left out)"
     )
+    timing: dict[str, float] = Field(
+        default_factory=dict,
+        description="seconds per phase of the tracking loop: wall and thread CPU of decode, "
+        "paint, tag, track, wait (for a frame), and the child's whole CPU time",
+    )
     episodes: list[EpisodeSlam] = Field(default_factory=list)
     notes: list[str] = Field(default_factory=list)

@@ -29,23 +29,50 @@ class TagFit:
     rms_m: float
 
 
-def detector(dictionary: int) -> cv2.aruco.ArucoDetector:
-    params = cv2.aruco.DetectorParameters()
-    # AprilTag's edge refinement: the least biased corners on rendered fisheye frames (tag
-    # distance +2.0 %, against +2.8 % subpixel, +3.2 % none; bench/bench_slam.py's scene)
-    params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_APRILTAG
-    return cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(dictionary), params)
+class TagDetector:
+    """Finds one tag's corners: a plain ArUco pass over the frame, then AprilTag edge
+    refinement on a crop around the tag only. AprilTag refinement gives the least biased
+    corners on rendered fisheye frames (tag distance +2.0 %, against +2.8 % subpixel,
+    +3.2 % none; bench/bench_slam.py's scene) but costs 3x a plain pass over a whole
+    960x720 frame; on the crop its corners match the whole-frame ones within 0.15 px."""
+
+    PAD = 0.5  # crop margin, in tag sizes
+
+    def __init__(self, dictionary: int) -> None:
+        words = cv2.aruco.getPredefinedDictionary(dictionary)
+        self.coarse = cv2.aruco.ArucoDetector(words, cv2.aruco.DetectorParameters())
+        params = cv2.aruco.DetectorParameters()
+        params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_APRILTAG
+        self.fine = cv2.aruco.ArucoDetector(words, params)
+
+    @staticmethod
+    def _find(det: cv2.aruco.ArucoDetector, img: np.ndarray, tag_id: int) -> np.ndarray | None:
+        corners, ids, _ = det.detectMarkers(img)
+        if ids is None or tag_id not in ids.ravel():
+            return None
+        return corners[list(ids.ravel()).index(tag_id)].reshape(4, 2).astype(np.float64)
+
+    def corners(self, gray: np.ndarray, tag_id: int) -> np.ndarray | None:
+        """(4, 2) pixel corners of `tag_id` in ArUco's order, or None."""
+        rough = self._find(self.coarse, gray, tag_id)
+        if rough is None:
+            return None
+        lo, hi = rough.min(0), rough.max(0)
+        pad = self.PAD * (hi - lo).max() + 8
+        x0, y0 = np.maximum(0, lo - pad).astype(int)
+        x1, y1 = np.minimum([gray.shape[1], gray.shape[0]], hi + pad).astype(int)
+        fine = self._find(self.fine, np.ascontiguousarray(gray[y0:y1, x0:x1]), tag_id)
+        return None if fine is None else fine + [x0, y0]
 
 
 def tag_pose(
-    gray: np.ndarray, det: cv2.aruco.ArucoDetector, tag_id: int, size_m: float, cam: Fisheye
+    gray: np.ndarray, det: TagDetector, tag_id: int, size_m: float, cam: Fisheye
 ) -> np.ndarray | None:
     """T_cam_tag (4x4) of the tag in a frame, or None when it is not seen."""
-    corners, ids, _ = det.detectMarkers(gray)
-    if ids is None or tag_id not in ids.ravel():
+    c = det.corners(gray, tag_id)
+    if c is None:
         return None
-    c = corners[list(ids.ravel()).index(tag_id)].reshape(1, 4, 2).astype(np.float64)
-    norm = cv2.fisheye.undistortPoints(c, cam.K, cam.D).reshape(4, 2)
+    norm = cv2.fisheye.undistortPoints(c.reshape(1, 4, 2), cam.K, cam.D).reshape(4, 2)
     s = size_m / 2
     obj = np.array([[-s, s, 0], [s, s, 0], [s, -s, 0], [-s, -s, 0]], np.float64)
     ok, rvec, tvec = cv2.solvePnP(obj, norm, np.eye(3), None, flags=cv2.SOLVEPNP_IPPE_SQUARE)

@@ -20,22 +20,27 @@ from server.pipeline.derived import (
 from server.pipeline.gripper import fisheye_for
 from server.pipeline.slam import STAGE
 from server.pipeline.slam.config import VOCAB_ENV
+from server.pipeline.slam.settings import SlamSettings, camera_to_body
 from server.pipeline.slam.summary import SlamSummary
-from server.pipeline.slam.trajectory import CSV_COLUMNS, read_umi_csv
+from server.pipeline.slam.trajectory import STATE_INTERPOLATED
 from server.pipeline.slam.vocab import build_vocabulary
 from server.pipeline.stage import StageContext, StageRefused, StageSkipped
+from server.pipeline.trajectory import COLUMNS, read_trajectory
 from synth.gopro_session import SYNTHETIC_INTRINSICS
 from synth.slam_scene import (
     ScenePath,
     ate,
     vocabulary_images,
     write_episodes,
+    write_imu,
     write_slam_clip,
     write_slam_config,
 )
 
 SIZE = (640, 480)
 CAM = fisheye_for(SYNTHETIC_INTRINSICS, SIZE)
+PATH = ScenePath(period_s=8.0)
+BLANK = (250, 275)
 needs_orbslam3 = pytest.mark.skipif(
     __import__("importlib").util.find_spec("pyorbslam3") is None,
     reason="pyorbslam3 has wheels for CPython 3.11 x86_64 only (the slam extra)",
@@ -60,29 +65,48 @@ def _summary(session) -> SlamSummary:
     return SlamSummary.model_validate_json((session / "derived" / SLAM_JSON).read_bytes())
 
 
+def _run_stage(session, vocabulary) -> str:
+    os.environ[VOCAB_ENV] = str(vocabulary)
+    try:
+        return STAGE.run(StageContext(session))
+    finally:
+        del os.environ[VOCAB_ENV]
+
+
 @pytest.fixture(scope="module")
 def tracked_run(tmp_path_factory, vocabulary):
-    """240 frames (1 m of path), a 25-frame blank stretch inside episode 1; SLAM run once.
+    """300 frames (1.2 m of path), a 25-frame blank stretch inside episode 1; SLAM run once.
 
     The blank comes late: ORB-SLAM3 drops a monocular map of 10 keyframes or fewer at the
     first lost frame, so the map must be made before it."""
     tmp = tmp_path_factory.mktemp("slam")
     session = _session(tmp)
-    clip = write_slam_clip(session, CAM, 240, blank=((190, 215),), path=ScenePath(period_s=8.0))
-    write_episodes(session, clip, [(15, 150), (140, 239)])
-    os.environ[VOCAB_ENV] = str(vocabulary)
-    try:
-        detail = STAGE.run(StageContext(session))
-    finally:
-        del os.environ[VOCAB_ENV]
-    return session, clip, detail
+    clip = write_slam_clip(session, CAM, 300, blank=(BLANK,), path=PATH)
+    write_episodes(session, clip, [(15, 150), (140, 299)])
+    return session, clip, _run_stage(session, vocabulary)
+
+
+@pytest.fixture(scope="module")
+def inertial_run(tmp_path_factory, vocabulary):
+    """6 s at 480x360 along a quicker path (the IMU must see accelerations for ORB-SLAM3 to
+    find the scale; its first inertial estimate comes after 2 s, a refined one after 5 s)
+    with what an IMU at UMI's camera-IMU transform measures; no blank stretch (a loss
+    before the inertial initialisation has finished resets the map); SLAM run once."""
+    size = (480, 360)
+    session = tmp_path_factory.mktemp("slam_imu") / "sessions" / "imu"
+    write_slam_config(session, SYNTHETIC_INTRINSICS, size)
+    path = ScenePath(period_s=4.0)
+    clip = write_slam_clip(session, fisheye_for(SYNTHETIC_INTRINSICS, size), 360, path=path)
+    write_imu(session, path, clip.times[-1] + 0.1, camera_to_body(SlamSettings()))
+    write_episodes(session, clip, [(0, 359)])
+    return session, clip, _run_stage(session, vocabulary)
 
 
 @needs_orbslam3
 def test_tracks_a_rendered_clip_with_small_error(tracked_run):
     session, clip, detail = tracked_run
-    traj = read_umi_csv(session / "derived" / SLAM_TRAJECTORY_CSV)
-    assert len(traj) == 240 and list(traj.frame_idx) == list(range(240))
+    traj = read_trajectory(session / "derived" / SLAM_TRAJECTORY_CSV)
+    assert len(traj) == 300 and list(traj.frame_idx) == list(range(300))
     s = _summary(session)
     assert s.mode == "mono" and s.source == "orbslam3" and "mono" in detail
     ep0 = s.episodes[0]
@@ -100,9 +124,38 @@ def test_tracks_a_rendered_clip_with_small_error(tracked_run):
     )
     assert s.world_frame == "table_tag" and s.scale_source == "tag"
     assert np.sqrt((direct**2).mean()) < 0.06
-    # ORB-SLAM3 sometimes dies saving the atlas after a relocalisation: then a note says so
-    atlas = session / "derived" / SLAM_ATLAS
-    assert atlas.exists() or any("no atlas written" in n for n in s.notes)
+    # no atlas unless slam.yaml asks (ORB-SLAM3 often died saving it after relocalising)
+    assert not (session / "derived" / SLAM_ATLAS).exists()
+
+
+@needs_orbslam3
+def test_frames_left_out_by_frame_step_get_interpolated_poses(tracked_run):
+    session, clip, _ = tracked_run
+    traj = read_trajectory(session / "derived" / SLAM_TRAJECTORY_CSV)
+    odd = np.zeros(len(traj), bool)
+    odd[1::2] = True  # frame_step 2: ORB-SLAM3 saw the even frames
+    between = odd & traj.tracked
+    assert (traj.state[between] == STATE_INTERPOLATED).all() and between.sum() > 100
+    assert (traj.state[~odd & traj.tracked] == 2).all()
+    # each lies between its neighbours, on the true path to within the tracking error
+    err = np.linalg.norm(traj.xyz[between] - clip.tag_frame_truth()[between, :3, 3], axis=1)
+    assert np.median(err) < 0.02
+
+
+@needs_orbslam3
+def test_mono_inertial_tracks_with_the_imus_metric_scale(inertial_run):
+    session, clip, detail = inertial_run
+    s = _summary(session)
+    assert s.mode == "mono-inertial" and s.scale_source == "imu" and "inertial" in detail
+    traj = read_trajectory(session / "derived" / SLAM_TRAJECTORY_CSV)
+    assert traj.tracked.mean() > 0.8, s
+    rmse, path, scale = ate(traj.T_wc, clip.tag_frame_truth())
+    # metric without the tag's help (inertial runs fit the tag rigidly): the similarity fit
+    # to the truth finds little scale to fix (15 s in the benchmark: 1.06); without the
+    # inertial initialisation it would be ~0.15 (a mono-inertial map starts at 4 units of
+    # median depth, the scene's is ~0.6 m).
+    assert abs(scale - 1) < 0.2, f"scale {scale:.3f}, ATE {rmse:.3f} m over {path:.2f} m"
+    assert rmse < 0.03, f"ATE {rmse:.3f} m over {path:.2f} m"
 
 
 @needs_orbslam3
@@ -111,7 +164,7 @@ def test_a_blank_stretch_inside_an_episode_gives_lost_frames(tracked_run):
     s = _summary(session)
     ep1 = s.episodes[1]
     assert ep1.lost >= 25, ep1  # every blank frame, at least
-    traj = read_umi_csv(session / "derived" / SLAM_TRAJECTORY_CSV)
+    traj = read_trajectory(session / "derived" / SLAM_TRAJECTORY_CSV)
     assert traj.lost[clip.blank].all()
     assert np.isfinite(traj.T_wc[~traj.lost]).all()
 
@@ -121,7 +174,7 @@ def test_outputs_follow_umis_columns_and_tum(tracked_run):
     session, _, _ = tracked_run
     text = (session / "derived" / SLAM_TRAJECTORY_CSV).read_text()
     rows = list(csv.reader(io.StringIO(text)))
-    assert tuple(rows[0]) == CSV_COLUMNS
+    assert tuple(rows[0]) == COLUMNS
     lost = [r for r in rows[1:] if r[3] == "True"]
     assert all(r[5:8] == ["0.000000000"] * 3 and r[11] == "1.000000000" for r in lost)
     tum = np.loadtxt(session / "derived" / SLAM_TRAJECTORY_TUM)
@@ -132,7 +185,7 @@ def test_outputs_follow_umis_columns_and_tum(tracked_run):
 def test_a_users_trajectory_is_used_as_it_is(tmp_path):
     session = tmp_path / "sessions" / "u"
     write_slam_clip(session, CAM, 20, textured=False)
-    header = ",".join(CSV_COLUMNS)
+    header = ",".join(COLUMNS)
     body = "".join(
         f"{i},{i / 59.94:.6f},2,False,False,{0.01 * i},0.5,0.25,0.0,0.0,0.0,1.0\n"
         for i in range(20)
@@ -156,7 +209,7 @@ def test_a_users_tum_file_lands_on_the_video_frames(tmp_path):
     rows = [f"{i / 59.94 + 0.001:.6f} {i * 0.1} 0 0 0 0 0 1" for i in range(5, 15)]
     (session / "raw" / "slam" / "camera_trajectory.tum").write_text("\n".join(rows))
     STAGE.run(StageContext(session))
-    traj = read_umi_csv(session / "derived" / SLAM_TRAJECTORY_CSV)
+    traj = read_trajectory(session / "derived" / SLAM_TRAJECTORY_CSV)
     assert list(np.flatnonzero(traj.tracked)) == list(range(5, 15))
     assert np.allclose(traj.T_wc[5:15, 0, 3], 0.1 * np.arange(5, 15))
 
