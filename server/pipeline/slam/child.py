@@ -21,7 +21,6 @@ import threading
 import time
 from pathlib import Path
 
-import cv2
 import numpy as np
 from pydantic import BaseModel
 
@@ -63,13 +62,10 @@ def _frames(job: ChildJob, times: np.ndarray, chapters):
         if len(run):
             spans.append((times[run[0]] - 1e-4, times[run[-1]] + 1e-4))
     want = set(wanted.tolist())
-    for frame in iter_gray_frames(chapters, spans=spans):
+    for frame in iter_gray_frames(chapters, spans=spans, size=job.size):
         i = int(np.clip(np.searchsorted(times, frame.time_s - 1e-4), 0, len(times) - 1))
         if i in want:
-            gray = frame.gray
-            if gray.shape[1] != job.size[0] or gray.shape[0] != job.size[1]:
-                gray = cv2.resize(gray, job.size, interpolation=cv2.INTER_AREA)
-            yield i, float(times[i]), gray
+            yield i, float(times[i]), frame.gray
 
 
 class _Clock:

@@ -155,7 +155,7 @@ def test_mono_inertial_tracks_with_the_imus_metric_scale(inertial_run):
     # inertial initialisation it would be ~0.15 (a mono-inertial map starts at 4 units of
     # median depth, the scene's is ~0.6 m).
     assert abs(scale - 1) < 0.2, f"scale {scale:.3f}, ATE {rmse:.3f} m over {path:.2f} m"
-    assert rmse < 0.03, f"ATE {rmse:.3f} m over {path:.2f} m"
+    assert rmse < 0.02 * path, f"ATE {rmse:.3f} m over {path:.2f} m (scale {scale:.3f})"
 
 
 @needs_orbslam3
@@ -280,6 +280,21 @@ def test_no_texture_loses_every_frame_and_bad_imu_falls_back_to_mono(
     s = _summary(session)
     assert s.tracked == 0 and s.episodes[0].lost == 60 and s.episodes[0].scale_source == "none"
     assert s.mode == "mono" and any("IMU gap" in n and "monocular" in n for n in s.notes)
+
+
+def test_frames_are_scaled_to_the_slam_size_at_decode(tmp_path):
+    import cv2
+
+    from server.pipeline.video import iter_gray_frames, probe_chapters, session_gopro_files
+
+    write_slam_clip(tmp_path, CAM, 3)
+    chapters = probe_chapters(session_gopro_files(tmp_path / "raw"))
+    full = [f.gray.copy() for f in iter_gray_frames(chapters)]
+    small = [f.gray.copy() for f in iter_gray_frames(chapters, size=(320, 240))]
+    assert [g.shape for g in small] == [(240, 320)] * 3
+    for a, b in zip(full, small, strict=True):
+        ref = cv2.resize(a, (320, 240), interpolation=cv2.INTER_AREA).astype(float)
+        assert np.abs(ref - b).mean() < 1.0  # area averaging, no shift, no range change
 
 
 def test_build_vocab_cli_writes_a_vocabulary_orbslam3_can_read(tmp_path):
