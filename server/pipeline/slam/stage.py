@@ -127,7 +127,7 @@ def _episodes(derived: Path) -> list[EpisodeRecord]:
 def _user_trajectory(slam_raw: Path, times: np.ndarray) -> tuple[Trajectory, str] | None:
     try:
         if (slam_raw / USER_CSV).exists():
-            return read_trajectory(slam_raw / USER_CSV), USER_CSV
+            return read_trajectory(slam_raw / USER_CSV).dense(), USER_CSV
         for name in USER_TUM:
             if (slam_raw / name).exists():
                 return from_tum(read_tum(slam_raw / name), times), name
