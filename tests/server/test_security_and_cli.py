@@ -11,6 +11,13 @@ from server.security import create_token, split_token, verify_token
 from synth.live import make_session
 
 
+def test_a_token_secret_may_hold_underscores():
+    secret = "ab_cd-" + "x" * 20 + "_4"  # token_urlsafe may end in "_4"
+    assert split_token(f"vtm_{'0' * 16}_{secret}") == ("0" * 16, secret)
+    assert split_token(f"vtm_{'0' * 15}_{secret}") is None
+    assert split_token("Bearer abc") is None
+
+
 def test_only_token_hashes_are_stored(tmp_path):
     db = tmp_path / "c.sqlite"
     catalog = Catalog(f"sqlite:///{db}")
