@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from importlib import import_module
 from importlib.metadata import entry_points
 from pathlib import Path
 from typing import Any, Protocol
@@ -41,6 +42,21 @@ class Reporter(Protocol):
 
 
 RunFunction = Callable[[Path, Any, Path, Reporter], str]
+
+
+def train_extra_run(module: str, trainer: str) -> RunFunction:
+    """A run function that imports `module`'s `train` when it runs: torch and the rest of the
+    train extra load only for a run, and a missing extra is a TrainerError saying what to add."""
+
+    def run(dataset: Path, cfg: Any, out: Path, reporter: Reporter) -> str:
+        try:
+            train = import_module(module).train
+        except ImportError as exc:
+            message = f"{trainer} needs the train extra (pip install 'vitamin[train]'): {exc}"
+            raise TrainerError(message) from exc
+        return train(dataset, cfg, out, reporter)
+
+    return run
 
 
 @dataclass(frozen=True)

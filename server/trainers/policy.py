@@ -20,7 +20,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from server.trainers import dataset as ds
 from server.trainers.config import Augment, DeviceName, VitConfig, existing_path
-from server.trainers.plugin import Reporter, Trainer, TrainerError
+from server.trainers.plugin import Trainer, train_extra_run
 
 POLICY_FILE = "policy.safetensors"
 LOWDIM = 10  # relative pose (3 + 6) + gripper width, per observation step
@@ -77,20 +77,11 @@ def check_dataset(path: Path) -> None:
         pass
 
 
-def run(dataset: Path, cfg: PolicyConfig, out: Path, reporter: Reporter) -> str:
-    try:
-        from server.trainers.diffusion import train
-    except ImportError as exc:
-        message = f"policy needs the train extra (pip install 'vitamin[train]'): {exc}"
-        raise TrainerError(message) from exc
-    return train(dataset, cfg, out, reporter)
-
-
 TRAINER = Trainer(
     name="policy",
     summary="visuo-tactile diffusion policy (1-D U-Net, DDPM training, DDIM sampling)",
     export_format="umi",
     config_model=PolicyConfig,
-    run=run,
+    run=train_extra_run("server.trainers.diffusion", "policy"),
     check_dataset=check_dataset,
 )

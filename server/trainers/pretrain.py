@@ -17,7 +17,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from server.trainers import dataset as ds
 from server.trainers.config import Augment, DeviceName, VitConfig, existing_path
-from server.trainers.plugin import Reporter, Trainer, TrainerError
+from server.trainers.plugin import Trainer, train_extra_run
 
 TACTILE_ENCODER = "tactile_encoder.safetensors"
 PRETRAIN_MODEL = "pretrain.safetensors"
@@ -56,20 +56,11 @@ def check_dataset(path: Path) -> None:
         pass
 
 
-def run(dataset: Path, cfg: PretrainConfig, out: Path, reporter: Reporter) -> str:
-    try:
-        from server.trainers.contrastive import train
-    except ImportError as exc:
-        message = f"pretrain needs the train extra (pip install 'vitamin[train]'): {exc}"
-        raise TrainerError(message) from exc
-    return train(dataset, cfg, out, reporter)
-
-
 TRAINER = Trainer(
     name="pretrain",
     summary="masked visuo-tactile contrastive pre-training of the tactile encoder",
     export_format="pretrain",
     config_model=PretrainConfig,
-    run=run,
+    run=train_extra_run("server.trainers.contrastive", "pretrain"),
     check_dataset=check_dataset,
 )
