@@ -291,6 +291,9 @@ class SessionSpec:
     gopro_shutter_tagged: bool = True  # False: no shutter tag, the aligner must not know it
     pi_sync_fps: float | None = None  # the sync camera's rate during sync phases (dithering)
     episodes: tuple[tuple[float, float], ...] = ()  # (start, stop) seconds after start
+    device_id: str = "pi-synth"
+    start_offset_s: float = 0.0  # the session starts this long after the seed's start time
+    scene: Scene | None = None  # what the GoPro sees between the sync phases (None: the screen)
 
 
 @dataclass
@@ -438,8 +441,9 @@ def _tactile_jpeg(name: str) -> bytes:
 def generate_session(root: Path, spec: SessionSpec) -> SyntheticSession:
     """Write a synthetic session under `root/sessions/<id>/raw/` and return its truth."""
     start_ns = SESSION_EPOCH_NS + spec.seed * 86_400_000_000_000
+    start_ns += round(spec.start_offset_s * 1e9)
     started_at = datetime.fromtimestamp(start_ns / 1e9, UTC)
-    session_id = session_id_for("pi-synth", started_at)
+    session_id = session_id_for(spec.device_id, started_at)
     raw = Path(root) / "sessions" / session_id / "raw"
     (raw / "gopro").mkdir(parents=True, exist_ok=False)
     screen = _screen(spec, start_ns)
@@ -464,6 +468,7 @@ def generate_session(root: Path, spec: SessionSpec) -> SyntheticSession:
         exposure_s=spec.gopro_exposure_s,
         seed=spec.seed + 2,
         keep=spans,
+        scene=spec.scene,
     )
     write_gopro_chapters(
         frames,
@@ -508,7 +513,7 @@ def _write_session_manifest(
         ]
     manifest = SessionManifest(
         session_id=session_id,
-        device_id="pi-synth",
+        device_id=spec.device_id,
         started_at=started_at,
         ended_at=datetime.fromtimestamp(start_ns / 1e9 + spec.duration_s, UTC),
         clock=ClockInfo(realtime_minus_monotonic_ns=start_ns - 1_000_000_000),

@@ -9,7 +9,11 @@ contracts give them, from a known truth:
   that opens and closes over each episode, detected in every other frame;
 - `derived/slam/camera_trajectory.csv` (UMI's columns), one row per GoPro frame: a camera
   moving on a known path, with the frames of `lost_frames` marked lost;
-- `derived/slam/slam.json` and `derived/filter.json`.
+- `derived/slam/slam.json` (in the table tag's world frame unless told otherwise) and
+  `derived/filter.json`.
+
+Two grippers recorded at once (the bimanual export's tests): give each its own
+`SessionSpec.device_id`, a `start_offset_s` and a `camera_pose` of its own.
 """
 
 from __future__ import annotations
@@ -18,6 +22,7 @@ import csv
 import io
 import json
 import shutil
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -30,6 +35,9 @@ from server.pipeline.trajectory import COLUMNS
 from server.pipeline.video import frame_times, probe_chapters, session_gopro_files
 from shared.manifest import write_atomic
 from synth.gopro_session import SessionSpec, SyntheticSession, generate_session
+
+# GoPro video time (N,) -> camera-to-world position (N,3) and rotation vector (N,3)
+Pose = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
 
 EXPORT_SPEC = SessionSpec(
     seed=21,
@@ -47,6 +55,11 @@ class ProcessedSession:
     session_dir: Path
     frame_t_s: np.ndarray  # GoPro video time of every frame
     invalid: set[int] = field(default_factory=set)  # episodes the filter refused
+    camera_pose: Pose | None = None  # GoPro time -> camera-to-world (None: true_camera_pose)
+
+    def __post_init__(self) -> None:
+        if self.camera_pose is None:
+            self.camera_pose = true_camera_pose
 
     @property
     def session_id(self) -> str:
@@ -77,18 +90,21 @@ def build_processed_session(
     invalid: tuple[int, ...] = (2,),
     lost_frames: tuple[int, ...] = (),
     scale_source: str = "imu",
+    camera_pose: Pose | None = None,
+    world_frame: str = "table_tag",
 ) -> ProcessedSession:
     """Generate, process and complete a session under `root/sessions/<id>`.
 
     `invalid`: episodes the filter marks invalid; `lost_frames`: GoPro frame indices whose
-    SLAM pose is lost.
+    SLAM pose is lost; `camera_pose`: the true camera path (default `true_camera_pose`);
+    `world_frame`: what `slam.json` says the trajectory's frame is.
     """
     synthetic = generate_session(root, spec)
     process_session(synthetic.session_dir)
     raw = synthetic.session_dir / "raw"
     t_s = frame_times(probe_chapters(session_gopro_files(raw)))
-    done = ProcessedSession(synthetic, synthetic.session_dir, t_s, set(invalid))
-    write_stage_outputs(done, set(lost_frames), scale_source)
+    done = ProcessedSession(synthetic, synthetic.session_dir, t_s, set(invalid), camera_pose)
+    write_stage_outputs(done, set(lost_frames), scale_source, world_frame)
     return done
 
 
@@ -96,14 +112,16 @@ def copy_processed_session(src: ProcessedSession, root: Path) -> ProcessedSessio
     """A private copy of a processed session under another data root."""
     dst = Path(root) / "sessions" / src.session_id
     shutil.copytree(src.session_dir, dst)
-    return ProcessedSession(src.synthetic, dst, src.frame_t_s, set(src.invalid))
+    return ProcessedSession(src.synthetic, dst, src.frame_t_s, set(src.invalid), src.camera_pose)
 
 
 def _episodes(session: ProcessedSession) -> list[dict]:
     return json.loads((session.derived / derived.EPISODES_JSON).read_text())
 
 
-def write_stage_outputs(session: ProcessedSession, lost: set[int], scale_source: str) -> None:
+def write_stage_outputs(
+    session: ProcessedSession, lost: set[int], scale_source: str, world_frame: str = "table_tag"
+) -> None:
     episodes = _episodes(session)
     _write_gripper(session, episodes)
     _write_trajectory(session, lost)
@@ -120,7 +138,12 @@ def write_stage_outputs(session: ProcessedSession, lost: set[int], scale_source:
                 "scale_source": scale_source,
             }
         )
-    slam = {"mode": "synthetic", "scale_source": scale_source, "episodes": per_episode}
+    slam = {
+        "mode": "synthetic",
+        "scale_source": scale_source,
+        "world_frame": world_frame,
+        "episodes": per_episode,
+    }
     write_atomic(session.derived / derived.SLAM_JSON, json.dumps(slam, indent=2).encode())
     write_filter(session, episodes)
 
@@ -164,7 +187,7 @@ def _write_gripper(session: ProcessedSession, episodes: list[dict]) -> None:
 
 def _write_trajectory(session: ProcessedSession, lost: set[int]) -> None:
     t = session.frame_t_s
-    pos, rotvec = true_camera_pose(t)
+    pos, rotvec = session.camera_pose(t)
     quat = Rotation.from_rotvec(rotvec).as_quat()  # x, y, z, w
     out = io.StringIO()
     writer = csv.writer(out, lineterminator="\n")

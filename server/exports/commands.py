@@ -35,6 +35,15 @@ def export(
     task: str = typer.Option("", "--task", help="task text (LeRobot)"),
     workers: int = typer.Option(0, "--workers", help="decode processes (0: one per CPU)"),
     force: bool = typer.Option(False, "--force", help="replace an existing --out"),
+    bimanual: bool = typer.Option(
+        False, "--bimanual", help="umi: two grippers recorded at once -> robot0/1, camera0/1"
+    ),
+    robot0: str | None = typer.Option(
+        None,
+        "--robot0",
+        help="bimanual: the device or session id that is robot0 (default: "
+        "the right gripper, UMI's rule)",
+    ),
     data: Path | None = DataOpt,
 ) -> None:
     """Write a dataset from processed sessions (beside --out, then renamed into place)."""
@@ -45,6 +54,8 @@ def export(
 
     if episodes not in (None, "valid", "all"):
         _fail(f"--episodes must be valid or all, not {episodes!r}")
+    if robot0 is not None and not bimanual:
+        _fail("--robot0 is for --bimanual exports")
     root = DataRoot(_settings(data).data)
     try:
         dirs = [root.session_dir(s) for s in session_ids]
@@ -59,7 +70,7 @@ def export(
                 out,
                 episodes=episodes,
                 force=force,
-                options=ExportOptions(task=task, workers=workers),
+                options=ExportOptions(task=task, workers=workers, bimanual=bimanual, robot0=robot0),
                 progress=lambda f, m: progress.update(bar, completed=f, description=m),
             )
         except ExportError as exc:
@@ -67,6 +78,11 @@ def export(
         except KeyboardInterrupt:
             _fail("cancelled; nothing was written at --out")
     stats = result.provenance.stats
+    if result.provenance.bimanual:
+        b = result.provenance.bimanual
+        typer.echo(f"robot0 {b['robot0_device']}, robot1 {b['robot1_device']} ({b['order']})")
+    for line in result.provenance.left_out:
+        typer.echo(f"left out: {line}")
     typer.echo(
         f"{result.path}: {stats.episodes} episodes, {stats.frames} frames, "
         f"{result.bytes / 1e6:.1f} MB; keys {', '.join(stats.keys)}"

@@ -191,6 +191,8 @@ def episode_blocks(
         if ci >= len(s.chapters):
             raise ExportError(f"session {s.session_id}: frame {e.frames[i]} beyond the video")
         stop = min(len(e), i + BLOCK_FRAMES, i + int(bases[ci + 1] - e.frames[i]))
+        skip = np.flatnonzero(np.diff(e.frames[i:stop]) != 1)  # bimanual camera1: a frame
+        stop = i + int(skip[0]) + 1 if len(skip) else stop  # repeated or skipped by the match
         ch = s.chapters[ci]
         tactile = {
             n: tuple(spool[(s.session_id, n)][int(k)] for k in idx[i:stop])

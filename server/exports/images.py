@@ -14,9 +14,11 @@ from server.exports.spec import ExportOptions, Progress
 if TYPE_CHECKING:
     from server.exports.replay_buffer import ReplayBufferWriter
 
-# the image keys of camera0 (ViTaMIn-B's names for the fingers' tactile images)
-IMAGE_KEYS = {"gopro": "camera0_rgb", "tactile_left": "camera0_left_tactile",
-              "tactile_right": "camera0_right_tactile"}  # fmt: skip
+
+def image_keys(camera: int = 0) -> dict[str, str]:
+    """The image keys of a camera (ViTaMIn-B's names for the fingers' tactile images)."""
+    return {"gopro": f"camera{camera}_rgb", "tactile_left": f"camera{camera}_left_tactile",
+            "tactile_right": f"camera{camera}_right_tactile"}  # fmt: skip
 
 
 def settings_of(options: ExportOptions) -> ImageSettings:
@@ -43,13 +45,15 @@ def write_images(
     scratch: Path,
     options: ExportOptions,
     progress: Progress,
+    camera: int = 0,
 ) -> list[str]:
-    """Create the image arrays and fill every chunk; returns the keys written."""
+    """Create the image arrays of `camera` and fill every chunk; returns the keys written."""
+    keys = image_keys(camera)
     names = tactile_names(plan)
     level, effort = options.compression_level, options.jpegxl_effort
-    writer.image_array(IMAGE_KEYS["gopro"], options.image_size, level, effort)
+    writer.image_array(keys["gopro"], options.image_size, level, effort)
     for n in names:
-        writer.image_array(IMAGE_KEYS[n], options.tactile_size, level, effort)
+        writer.image_array(keys[n], options.tactile_size, level, effort)
     progress(0.0, "copying tactile frames")
     spool = spool_tactile(plan, scratch)
     blocks = [b for bs in plan_blocks(plan, spool, scratch, names) for b in bs]
@@ -57,10 +61,10 @@ def write_images(
     step, total = 0, plan.frames
     for out in render_blocks(blocks, settings_of(options), sink, options.workers):
         for i, chunk in enumerate(out.gopro):
-            writer.put_chunk(IMAGE_KEYS["gopro"], step + i, chunk)
+            writer.put_chunk(keys["gopro"], step + i, chunk)
         for n, chunks in out.tactile.items():
             for i, chunk in enumerate(chunks):
-                writer.put_chunk(IMAGE_KEYS[n], step + i, chunk)
+                writer.put_chunk(keys[n], step + i, chunk)
         step += out.count
         progress(step / total, f"{step} of {total} frames")
-    return [IMAGE_KEYS["gopro"], *(IMAGE_KEYS[n] for n in names)]
+    return [keys["gopro"], *(keys[n] for n in names)]

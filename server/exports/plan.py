@@ -5,6 +5,8 @@ A session missing a file a format needs is named with what is missing. With pose
 episode is cut at its SLAM-lost frames into tracked runs, and runs shorter than
 `min_episode_frames` are dropped, as UMI's dataset plan does; `demo_start_pose` and
 `demo_end_pose` are the TCP poses at the first and last tracked frame of the episode.
+Two grippers recorded at once (`ExportOptions.bimanual`) are paired in
+`server/exports/bimanual.py`: each robot0 episode then carries its robot1 `partner`.
 """
 
 from __future__ import annotations
@@ -76,6 +78,8 @@ class ExportEpisode:
     width: np.ndarray | None = None  # (n,) metres
     demo_start_pose: np.ndarray | None = None  # (6,)
     demo_end_pose: np.ndarray | None = None
+    # bimanual: the other gripper's episode at this one's frame times (robot1, camera1)
+    partner: ExportEpisode | None = None
 
     def __len__(self) -> int:
         return len(self.frames)
@@ -88,10 +92,19 @@ class ExportPlan:
     episodes: list[ExportEpisode]
     fps: float
     dropped: list[str] = field(default_factory=list)  # what was left out, and why
+    bimanual: dict | None = None  # the pairing (server/exports/bimanual.py), for provenance
 
     @property
     def frames(self) -> int:
         return sum(len(e) for e in self.episodes)
+
+    def arm(self, robot: int) -> ExportPlan:
+        """The plan of one gripper: robot0's episodes, or (bimanual) robot1's partners."""
+        if robot == 0:
+            return self
+        episodes = [e.partner for e in self.episodes]
+        sessions = [s for s in self.sessions if any(e.session is s for e in episodes)]
+        return ExportPlan(self.format, sessions, episodes, self.fps)
 
 
 def load_session(session_dir: Path, needs: tuple[str, ...]) -> SessionInputs:
@@ -177,7 +190,7 @@ def tcp_poses(traj: Trajectory, frames: np.ndarray, cam_to_tcp_m) -> np.ndarray:
     return np.concatenate([pos, rot.as_rotvec()], axis=1)
 
 
-def _selected(s: SessionInputs, record: EpisodeRecord, which: EpisodeChoice) -> str | None:
+def left_out_reason(s: SessionInputs, record: EpisodeRecord, which: EpisodeChoice) -> str | None:
     """Why an episode is left out, or None to export it."""
     if record.frames_file is None:
         return "no GoPro frames"
@@ -196,7 +209,17 @@ def _selected(s: SessionInputs, record: EpisodeRecord, which: EpisodeChoice) -> 
     return None
 
 
-def _tracked_runs(tracked: np.ndarray) -> list[slice]:
+def tactile_gap_mask(e: ExportEpisode) -> np.ndarray:
+    """Frames whose nearest tactile frame is over half a period away (all, without tactile)."""
+    if not e.tactile_dt_ms:
+        return np.ones(len(e), bool)
+    gaps = np.zeros(len(e), bool)
+    for n, dt in e.tactile_dt_ms.items():
+        gaps |= np.abs(dt) > e.session.tactile_period_ms(n) / 2
+    return gaps
+
+
+def tracked_runs(tracked: np.ndarray) -> list[slice]:
     edges = np.flatnonzero(np.diff(np.concatenate([[0], tracked.astype(np.int8), [0]])))
     return [slice(a, b) for a, b in zip(edges[::2], edges[1::2], strict=True)]
 
@@ -206,22 +229,24 @@ def episodes_of(
 ) -> list[ExportEpisode]:
     out = []
     for record in s.records:
-        why = _selected(s, record, which)
+        why = left_out_reason(s, record, which)
         if why is not None:
             dropped.append(f"{s.session_id} episode {record.index}: {why}")
             continue
-        with np.load(s.session_dir / "derived" / record.frames_file) as z:
-            table = {k: z[k] for k in z.files}
-        out.extend(_cut(s, record.index, table, options, dropped))
+        out.extend(_cut(s, record.index, frame_table(s, record), options, dropped))
     return out
 
 
-def _cut(s, index, table, options, dropped) -> list[ExportEpisode]:
+def frame_table(s: SessionInputs, record: EpisodeRecord) -> dict[str, np.ndarray]:
+    """The episode's frame table (`derived/episodes/episode_NNNN.frames.npz`)."""
+    with np.load(s.session_dir / "derived" / record.frames_file) as z:
+        return {k: z[k] for k in z.files}
+
+
+def whole_episode(s: SessionInputs, index: int, table, dropped) -> ExportEpisode | None:
+    """An episode's frames, tactile matches and widths, before any cut (None: left out)."""
     frames = table["gopro_frame"].astype(np.int64)
     tactile = [n for n in TACTILE if f"{n}_index" in table]
-    gaps = np.ones(len(frames), bool) if not tactile else np.zeros(len(frames), bool)
-    for n in tactile:
-        gaps |= np.abs(table[f"{n}_dt_ms"]) > s.tactile_period_ms(n) / 2
     whole = ExportEpisode(
         session=s,
         source_index=index,
@@ -229,19 +254,34 @@ def _cut(s, index, table, options, dropped) -> list[ExportEpisode]:
         t_s=table["gopro_t_s"],
         tactile_index={n: table[f"{n}_index"] for n in tactile},
         tactile_dt_ms={n: table[f"{n}_dt_ms"] for n in tactile},
-        tactile_gaps=int(gaps.sum()),
+        tactile_gaps=0,
     )
+    whole.tactile_gaps = int(tactile_gap_mask(whole).sum())
     if s.widths is not None:
         if len(s.widths[0]) == 0:
             dropped.append(f"{s.session_id} episode {index}: no gripper width detected")
-            return []
+            return None
         whole.width = np.interp(whole.t_s, *s.widths)
-    if s.trajectory is None:
-        return [whole]
-    traj = s.trajectory
+    return whole
+
+
+def tracked_frames(traj: Trajectory, frames: np.ndarray) -> np.ndarray:
+    """Per frame: whether SLAM tracked it (frames beyond the trajectory: lost)."""
     tracked = np.zeros(len(frames), bool)
     inside = frames < len(traj.tracked)
     tracked[inside] = traj.tracked[frames[inside]]
+    return tracked
+
+
+def _cut(s, index, table, options, dropped) -> list[ExportEpisode]:
+    whole = whole_episode(s, index, table, dropped)
+    if whole is None:
+        return []
+    if s.trajectory is None:
+        return [whole]
+    frames, traj = whole.frames, s.trajectory
+    tracked = tracked_frames(traj, frames)
+    gaps = tactile_gap_mask(whole)
     if not tracked.any():
         dropped.append(f"{s.session_id} episode {index}: SLAM lost every frame")
         return []
@@ -249,18 +289,20 @@ def _cut(s, index, table, options, dropped) -> list[ExportEpisode]:
     pose[tracked] = tcp_poses(traj, frames[tracked], options.cam_to_tcp_m)
     first, last = np.flatnonzero(tracked)[[0, -1]]
     runs = []
-    for run in _tracked_runs(tracked):
+    for run in tracked_runs(tracked):
         if run.stop - run.start < options.min_episode_frames:
             dropped.append(
                 f"{s.session_id} episode {index}: a tracked run of {run.stop - run.start} "
                 f"frames (< {options.min_episode_frames})"
             )
             continue
-        runs.append(_slice(whole, run, pose, first, last, int(gaps[run].sum())))
+        runs.append(slice_episode(whole, run, pose, first, last, int(gaps[run].sum())))
     return runs
 
 
-def _slice(e: ExportEpisode, run: slice, pose, first: int, last: int, gaps: int) -> ExportEpisode:
+def slice_episode(
+    e: ExportEpisode, run: slice, pose, first: int, last: int, gaps: int
+) -> ExportEpisode:
     return ExportEpisode(
         session=e.session,
         source_index=e.source_index,
@@ -287,6 +329,8 @@ def plan_export(
     which = which or fmt.default_episodes
     if not session_dirs:
         raise ExportError("no sessions given")
+    if options.bimanual and fmt.name != "umi":
+        raise ExportError(f"--bimanual is for --format umi only, not {fmt.name}")
     errors, sessions = [], []
     for d in session_dirs:
         try:
@@ -299,8 +343,14 @@ def plan_export(
     if len(rates) > 1:
         raise ExportError(f"the sessions' GoPro frame rates differ ({sorted(rates)} fps)")
     dropped: list[str] = []
-    episodes = [e for s in sessions for e in episodes_of(s, which, options, dropped)]
+    if options.bimanual:
+        from server.exports.bimanual import pair_sessions
+
+        episodes, sessions, report = pair_sessions(sessions, which, options, dropped)
+    else:
+        episodes = [e for s in sessions for e in episodes_of(s, which, options, dropped)]
+        report = None
     if not episodes:
         detail = f" ({'; '.join(dropped)})" if dropped else ""
         raise ExportError(f"no {'valid ' if which == 'valid' else ''}episode to export{detail}")
-    return ExportPlan(fmt, sessions, episodes, sessions[0].fps, dropped)
+    return ExportPlan(fmt, sessions, episodes, sessions[0].fps, dropped, report)

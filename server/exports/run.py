@@ -57,6 +57,7 @@ class Provenance(BaseModel):
     left_out: list[str]
     options: ExportOptions
     stats: ExportStats
+    bimanual: dict | None = None  # the pairing of two grippers (server/exports/bimanual.py)
 
 
 class ExportResult(BaseModel):
@@ -131,6 +132,7 @@ def make_provenance(plan: ExportPlan, which, options, stats) -> Provenance:
         left_out=plan.dropped,
         options=options,
         stats=stats,
+        bimanual=plan.bimanual,
     )
 
 

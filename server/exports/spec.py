@@ -43,6 +43,15 @@ class ExportOptions(BaseModel):
         0.1, ge=0, le=60, description="pretrain: the future frame's offset"
     )
     task: str = Field("", max_length=500, description="task text (LeRobot); default: the session's")
+    bimanual: bool = Field(
+        False, description="umi: two grippers recorded at once -> robot0/robot1, camera0/camera1"
+    )
+    robot0: str | None = Field(
+        None,
+        max_length=96,
+        description="bimanual: the device (or session) id that is robot0 (default: UMI's "
+        "right-to-left rule, the right gripper is robot0)",
+    )
 
 
 class ExportStats(BaseModel):
