@@ -97,6 +97,8 @@ def create(
     if since is not None and since.tzinfo is None:
         since = since.replace(tzinfo=UTC)
     options = (options or ExportOptions()).model_copy(update={"task": task})
+    if options.bimanual:
+        raise ExportError("a named dataset is single-gripper: export two grippers with --bimanual")
     ds = Dataset(name=name, format=fmt, task=task, device=device, since=since,
                  created_at=datetime.now(UTC), options=options)  # fmt: skip
     save(root, ds)

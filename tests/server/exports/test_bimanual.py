@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from server.exports import datasets
 from server.exports.errors import ExportError
 from server.exports.frames import episode_blocks
 from server.exports.plan import ExportEpisode, load_session, plan_export
@@ -20,6 +21,7 @@ from server.exports.registry import get_format
 from server.exports.run import export_sessions
 from server.pipeline import derived
 from server.pipeline.video import probe_chapters, session_gopro_files
+from server.storage import DataRoot
 from shared.manifest import write_atomic
 from synth.bimanual import LEFT, LEFT_LOST, RIGHT, build_bimanual_pair
 from synth.processed_session import copy_processed_session, true_width_m
@@ -218,12 +220,15 @@ def test_refused_without_the_table_tag_frame(pair, tmp_path):
     assert not (tmp_path / "d.zarr.zip").exists()
 
 
-def test_refused_with_one_gripper_or_another_format(pair):
+def test_refused_with_one_gripper_another_format_or_as_a_named_dataset(pair, tmp_path):
     right, _ = pair
     with pytest.raises(ExportError, match="exactly two grippers"):
         plan_export([right.session_dir], get_format("umi"), None, BIMANUAL)
     with pytest.raises(ExportError, match="for --format umi only"):
         plan_export([right.session_dir], get_format("lerobot"), None, BIMANUAL)
+    root = DataRoot(tmp_path / "root").init()
+    with pytest.raises(ExportError, match="a named dataset is single-gripper"):
+        datasets.create(root, "fold", "umi", "fold the cloth", None, None, BIMANUAL)
 
 
 def test_a_repeated_or_skipped_camera1_frame_starts_a_new_block(pair, tmp_path):
