@@ -80,7 +80,7 @@ def export(
     stats = result.provenance.stats
     if result.provenance.bimanual:
         b = result.provenance.bimanual
-        typer.echo(f"robot0 {b['robot0_device']}, robot1 {b['robot1_device']} ({b['order']})")
+        typer.echo(f"robot0 {b['robot0_device']}, robot1 {b['robot1_device']}: {b['order']}")
     for line in result.provenance.left_out:
         typer.echo(f"left out: {line}")
     typer.echo(

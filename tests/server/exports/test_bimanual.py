@@ -175,6 +175,9 @@ def test_robot0_can_be_named(pair):
     assert {e.session.session_id for e in plan.episodes} == {left.session_id}
     assert {e.partner.session.session_id for e in plan.episodes} == {right.session_id}
     assert all(len(e) == len(e.partner) for e in plan.episodes)
+    by_session = BIMANUAL.model_copy(update={"robot0": left.session_id})
+    plan = plan_export([right.session_dir, left.session_dir], get_format("umi"), None, by_session)
+    assert plan.bimanual["robot0_device"] == LEFT
     with pytest.raises(ExportError, match="--robot0 pi-nope: not one of the devices"):
         plan_export(
             [right.session_dir, left.session_dir],
