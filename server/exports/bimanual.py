@@ -140,6 +140,7 @@ def pair_sessions(
                     "robot1_session": e.partner.session.session_id,
                     "robot1_source_episode": e.partner.source_index,
                     "robot1_first_gopro_frame": int(e.partner.frames[0]),
+                    "robot1_tactile_gap_frames": e.partner.tactile_gaps,
                 }
             )
         episodes.extend(built)
