@@ -23,7 +23,7 @@ from scipy.spatial.transform import Rotation
 from server.exports.errors import ExportError
 from server.exports.spec import EpisodeChoice, ExportFormat, ExportOptions
 from server.pipeline import derived
-from server.pipeline.episodes import EpisodeRecord
+from server.pipeline.episodes import EpisodeRecord, tactile_gap
 from server.pipeline.sync import SyncResult
 from server.pipeline.video import Chapter, probe_chapters, session_gopro_files
 from shared.manifest import SessionManifest, read_manifest
@@ -73,7 +73,7 @@ class ExportEpisode:
     t_s: np.ndarray  # their GoPro video time
     tactile_index: dict[str, np.ndarray]  # per finger: index in that stream's time order
     tactile_dt_ms: dict[str, np.ndarray]
-    tactile_gaps: int  # frames whose nearest tactile frame is > half a period away
+    tactile_gaps: int  # frames with a tactile gap (server.pipeline.episodes.tactile_gap)
     tcp_pose: np.ndarray | None = None  # (n, 6): position, rotation vector
     width: np.ndarray | None = None  # (n,) metres
     demo_start_pose: np.ndarray | None = None  # (6,)
@@ -210,12 +210,13 @@ def left_out_reason(s: SessionInputs, record: EpisodeRecord, which: EpisodeChoic
 
 
 def tactile_gap_mask(e: ExportEpisode) -> np.ndarray:
-    """Frames whose nearest tactile frame is over half a period away (all, without tactile)."""
+    """Frames with a tactile gap in some stream, as the filter counts them (all, without
+    tactile)."""
     if not e.tactile_dt_ms:
         return np.ones(len(e), bool)
     gaps = np.zeros(len(e), bool)
     for n, dt in e.tactile_dt_ms.items():
-        gaps |= np.abs(dt) > e.session.tactile_period_ms(n) / 2
+        gaps |= tactile_gap(dt, e.session.tactile_period_ms(n))
     return gaps
 
 

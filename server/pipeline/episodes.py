@@ -203,6 +203,18 @@ def read_episodes(session_dir: Path) -> list[EpisodeRecord]:
     return TypeAdapter(list[EpisodeRecord]).validate_json(path.read_bytes())
 
 
+# Half a period is the farthest a stream's nearest frame can be with even timing, and a
+# dropped frame takes it up to a whole period: the quarter between absorbs timestamp jitter
+# (a 30 fps stream sampled by a 59.94 fps GoPro sits at half a period every few seconds).
+TACTILE_GAP_PERIODS = 0.75
+
+
+def tactile_gap(dt_ms: np.ndarray, period_ms: float) -> np.ndarray:
+    """Per GoPro frame: whether the stream's nearest frame (`<name>_dt_ms`) is too far away
+    to count as seen (more than `TACTILE_GAP_PERIODS` of the stream's period)."""
+    return np.abs(dt_ms) > TACTILE_GAP_PERIODS * period_ms
+
+
 # --- stage declaration -------------------------------------------------------------------
 
 

@@ -10,8 +10,9 @@ rules (docs/pipeline.md, "Filter"), in order; the first one an episode breaks is
    `min_tracked_frames` are tracked;
 4. scale: `slam/slam.json` gives the episode a scale source other than "none";
 5. gripper: the width was detected on at least `min_gripper_detected_fraction` of its frames;
-6. tactile: every tactile stream has a frame within half its period of each GoPro frame,
-   except at most `max_tactile_gap_frames` frames.
+6. tactile: every tactile stream has a frame within 3/4 of its period of each GoPro frame
+   (`episodes.tactile_gap`: a dropped frame, not jitter), except at most
+   `max_tactile_gap_frames` frames.
 
 Thresholds: UMI's defaults, overridden by `<data root>/config/filter.toml` (same keys as
 `FilterThresholds`); the file is an input of the stage, so editing it re-runs the filter.
@@ -32,7 +33,12 @@ from server.pipeline.derived import (
     SLAM_TRAJECTORY_CSV,
     save_model,
 )
-from server.pipeline.episodes import EpisodeRecord, read_episodes
+from server.pipeline.episodes import (
+    TACTILE_GAP_PERIODS,
+    EpisodeRecord,
+    read_episodes,
+    tactile_gap,
+)
 from server.pipeline.stage import Stage, StageContext, StageRefused
 from server.pipeline.trajectory import read_trajectory
 from shared.topics import TACTILE_LEFT_IMAGE, TACTILE_RIGHT_IMAGE
@@ -53,7 +59,7 @@ class FilterThresholds(BaseModel):
         0.5, ge=0, le=1, description="fraction of the episode's frames with a measured width"
     )
     max_tactile_gap_frames: int = Field(
-        0, ge=0, description="GoPro frames allowed without a tactile frame within half a period"
+        0, ge=0, description="GoPro frames allowed without a tactile frame within 3/4 period"
     )
 
 
@@ -195,16 +201,17 @@ def _detected_fraction(gopro_t: np.ndarray, gripper: tuple[np.ndarray, np.ndarra
 
 
 def _tactile_gaps(table: dict[str, np.ndarray], facts: _Facts) -> tuple[int, str]:
-    """Frames where some tactile stream has no frame within half its period; the worst one."""
+    """Frames where some tactile stream has a gap (`tactile_gap`); the worst stream."""
     n = len(table["gopro_frame"])
     gap = np.zeros(n, bool)
     worst, worst_n = "", -1
     for name, period in facts.tactile_periods_s.items():
         dt = table.get(f"{name}_dt_ms")
-        mine = np.ones(n, bool) if dt is None else np.abs(dt) > period / 2 * 1e3
+        mine = np.ones(n, bool) if dt is None else tactile_gap(dt, period * 1e3)
         gap |= mine
         if mine.sum() > worst_n:
-            worst, worst_n = f"{name} (half period {period / 2 * 1e3:.1f} ms)", int(mine.sum())
+            allowed_ms = TACTILE_GAP_PERIODS * period * 1e3
+            worst, worst_n = f"{name} (nearest frame > {allowed_ms:.1f} ms)", int(mine.sum())
     if facts.missing_tactile:
         gap[:] = True
         worst = f"{', '.join(facts.missing_tactile)} not recorded"
@@ -261,7 +268,7 @@ def _first_broken(
     if v.tactile_gap_frames > th.max_tactile_gap_frames:
         return (
             f"tactile gap: {v.tactile_gap_frames} of {v.frames} frames without a tactile frame "
-            f"within half a period, worst {worst} (at most {th.max_tactile_gap_frames})"
+            f"near them, worst {worst} (at most {th.max_tactile_gap_frames})"
         )
     return ""
 

@@ -17,12 +17,13 @@ def test_tactile_gaps_are_counted_per_episode(private):
     path = private.derived / "episodes" / "episode_0000.frames.npz"
     with np.load(path) as z:
         table = {k: z[k] for k in z.files}
-    half = 1e3 / 30 / 2
-    before = (np.abs(table["tactile_left_dt_ms"]) > half) | (
-        np.abs(table["tactile_right_dt_ms"]) > half
+    allowed = 0.75 * 1e3 / 30  # 3/4 of the tactile period: 25 ms
+    before = (np.abs(table["tactile_left_dt_ms"]) > allowed) | (
+        np.abs(table["tactile_right_dt_ms"]) > allowed
     )
-    table["tactile_left_dt_ms"][10:15] = 40.0  # more than half of a 33 ms period
-    table["tactile_right_dt_ms"][12:18] = -20.0
+    table["tactile_left_dt_ms"][10:15] = 40.0  # a dropped frame
+    table["tactile_right_dt_ms"][12:18] = -26.0
+    table["tactile_left_dt_ms"][20:25] = 18.0  # over half a period: jitter, not a gap
     after = before.copy()
     after[10:18] = True
     buf = io.BytesIO()

@@ -26,7 +26,8 @@ from synth.derived_files import (
 
 FPS = 59.94
 GAP = np.full(100, 2.0)
-GAP[[10, 50, 90]] = 20.0  # beyond half of the 33.3 ms tactile period
+GAP[20:30] = 18.5  # beyond half of the 33.3 ms tactile period: jitter, not a gap
+GAP[[10, 50, 90]] = 26.0  # beyond 3/4 of it: a dropped frame
 EPISODES = [
     EpisodeSpec(0, 120),  # valid
     EpisodeSpec(200, 100, aligned=False, reason="the GoPro video covers only part of it"),
@@ -46,10 +47,10 @@ REASONS = [
     "SLAM tracked 59 frames (at least 60)",
     "unscaled: no IMU, table tag or user scale for this episode",
     "gripper width detected on 40% of frames (at least 50%)",
-    "tactile gap: 3 of 100 frames without a tactile frame within half a period, worst "
-    "tactile_right (half period 16.7 ms) (at most 0)",
-    "tactile gap: 100 of 100 frames without a tactile frame within half a period, worst "
-    "tactile_left (half period 16.7 ms) (at most 0)",
+    "tactile gap: 3 of 100 frames without a tactile frame near them, worst "
+    "tactile_right (nearest frame > 25.0 ms) (at most 0)",
+    "tactile gap: 100 of 100 frames without a tactile frame near them, worst "
+    "tactile_left (nearest frame > 25.0 ms) (at most 0)",
 ]
 
 
