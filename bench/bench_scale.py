@@ -255,7 +255,7 @@ def process_bench(tmp: Path, cores: int, n_sessions: int) -> None:
     ]
     spec = processing_spec(scene, "pi-bench0")
     mb = sum(f.stat().st_size for f in raws[0].rglob("*") if f.is_file()) / 1e6
-    print(f"{n_sessions} sessions of {spec.duration_s:.0f} s (sync phases of {spec.phase_s:.0f}"
+    print(f"{n_sessions} sessions of {spec.duration_s:.0f} s (sync phases of {spec.phase_s:g}"
           f" s, {len(spec.episodes)} episode, GoPro {GOPRO_SIZE[0]}x{GOPRO_SIZE[1]} "
           f"{spec.gopro_fps} fps, {mb:.1f} MB each), {cores} cores; built in "
           f"{time.perf_counter() - t0:.0f} s, load {_load()}", flush=True)  # fmt: skip
