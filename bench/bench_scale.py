@@ -201,32 +201,38 @@ def ingest_bench(tmp: Path, cores: int) -> None:
         print(f"{name:<24}{row['per_hour']:>12.0f}{row['noop_s'] * 1e3:>12.0f} ms")
 
 
+def _require(ok: bool, why: str) -> None:
+    if not ok:
+        raise RuntimeError(why)
+
+
 def check_processed(root: Path) -> None:
-    """Every session of the data root has a SLAM trajectory with tracked frames and filter
-    verdicts for every episode; raises AssertionError otherwise."""
+    """Every session of the data root ran its stages (imu aside), has a SLAM trajectory with
+    most fed frames tracked and a filter verdict for every episode; raises RuntimeError
+    otherwise (not `assert`: it holds under `python -O` too)."""
     from server.pipeline.derived import SLAM_JSON, SLAM_TRAJECTORY_CSV, derived_dir
     from server.pipeline.process import read_summary
     from server.pipeline.slam.summary import SlamSummary
 
     sessions = sorted((root / "sessions").iterdir())
-    assert sessions, f"no sessions in {root}"
+    _require(bool(sessions), f"no sessions in {root}")
     for session in sessions:
         summary = read_summary(session)
-        assert summary is not None, f"{session.name}: not processed"
+        _require(summary is not None, f"{session.name}: not processed")
         not_ran = [
             f"{r.name} {r.status}: {r.detail}"
             for r in summary.stages
             if r.status != "ran" and r.name != "imu"  # the synthetic clip has no GPMF
         ]
-        assert not not_ran, f"{session.name}: {'; '.join(not_ran)}"
+        _require(not not_ran, f"{session.name}: {'; '.join(not_ran)}")
         derived = derived_dir(session)
-        assert (derived / SLAM_TRAJECTORY_CSV).is_file(), f"{session.name}: no trajectory"
+        _require((derived / SLAM_TRAJECTORY_CSV).is_file(), f"{session.name}: no trajectory")
         slam = SlamSummary.model_validate_json((derived / SLAM_JSON).read_bytes())
         tracked = f"{session.name}: SLAM tracked {slam.tracked} of {slam.fed_frames} frames"
-        assert slam.tracked > 0.5 * slam.fed_frames, tracked
-        assert summary.filter is not None and summary.episodes, f"{session.name}: no verdicts"
+        _require(slam.tracked > 0.5 * slam.fed_frames, tracked)
+        _require(summary.filter is not None and bool(summary.episodes), f"{session.name}: no verdicts")
         verdicts = {v.index for v in summary.filter.episodes}
-        assert verdicts == {e.index for e in summary.episodes}, f"{session.name}: {verdicts}"
+        _require(verdicts == {e.index for e in summary.episodes}, f"{session.name}: {verdicts}")
 
 
 def process_bench(tmp: Path, cores: int, n_sessions: int) -> None:
