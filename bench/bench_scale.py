@@ -230,7 +230,8 @@ def check_processed(root: Path) -> None:
         slam = SlamSummary.model_validate_json((derived / SLAM_JSON).read_bytes())
         tracked = f"{session.name}: SLAM tracked {slam.tracked} of {slam.fed_frames} frames"
         _require(slam.tracked > 0.5 * slam.fed_frames, tracked)
-        _require(summary.filter is not None and bool(summary.episodes), f"{session.name}: no verdicts")
+        has_verdicts = summary.filter is not None and bool(summary.episodes)
+        _require(has_verdicts, f"{session.name}: no verdicts")
         verdicts = {v.index for v in summary.filter.episodes}
         _require(verdicts == {e.index for e in summary.episodes}, f"{session.name}: {verdicts}")
 
