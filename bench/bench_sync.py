@@ -52,11 +52,26 @@ def hard_fields(seed: int, **overrides) -> dict:
     return fields | overrides
 
 
-def session_error_ms(root: Path, spec: SessionSpec) -> tuple[float, dict]:
+def session_errors_ms(
+    root: Path, spec: SessionSpec, field_modes: tuple[bool, ...] = (True,)
+) -> list[tuple[float, dict] | SyncError]:
+    """Per way of aligning (with or without the timing field's rows): the session's error."""
     session = generate_session(root, spec)
-    result = run_sync(session.session_dir)
+    out: list[tuple[float, dict] | SyncError] = []
+    for use_field in field_modes:
+        try:
+            result = run_sync(session.session_dir, use_field=use_field)
+        except SyncError as exc:
+            out.append(exc)
+            continue
+        out.append(_error(session, result))
+    return out
+
+
+def _error(session, result) -> tuple[float, dict]:
     t = np.arange(session.gopro_frames) / session.gopro_fps
     err = (np.asarray(result.session_ns(t)) - session.true_session_ns(t)) / 1e6
+    spec = session.spec
     info = {
         "matches": result.n_matches,
         "drift_true": spec.drift_ppm,
@@ -64,6 +79,7 @@ def session_error_ms(root: Path, spec: SessionSpec) -> tuple[float, dict]:
         "sd_ms": result.uncertainty_ms,
         "width_ms": result.feasible_width_ms,
         "gp_exposure_ms": result.gopro.exposure_s * 1e3,
+        "field": result.sync_camera.field_changes,
     }
     return float(np.abs(err).max()), info
 
@@ -75,10 +91,12 @@ def accuracy(
     label: str = "",
     durations: tuple[int, ...] = DURATIONS_S,
     hard: bool = False,
+    field_modes: tuple[bool, ...] = (True,),
     **spec_fields,
-) -> list[float]:
+) -> dict[bool, list[float]]:
+    """Errors per seed for each of `field_modes` (aligned with / without the field's rows)."""
     rng = np.random.default_rng(2026)
-    errors = []
+    errors: dict[bool, list[float]] = {m: [] for m in field_modes}
     with tempfile.TemporaryDirectory() as tmp:
         for k in range(seeds):
             fields = hard_fields(100 + k, **spec_fields) if hard else spec_fields
@@ -94,21 +112,23 @@ def accuracy(
                 dense_only_in_phases=True,
                 **fields,
             )
-            try:
-                e, info = session_error_ms(Path(tmp) / str(k), spec)
-            except SyncError as exc:
-                print(f"  seed {spec.seed}: refused: {exc}")
-                errors.append(float("inf"))
-                continue
-            errors.append(e)
-            print(
-                f"  {label}seed {spec.seed} {spec.duration_s / 60:4.0f} min drift "
-                f"{info['drift_true']:+6.1f} ppm (est {info['drift_est']:+6.1f}): "
-                f"{info['matches']} matches, max error {e:.3f} ms "
-                f"(reported sd {info['sd_ms']:.2f} ms, feasible width {info['width_ms']:.1f} ms, "
-                f"GoPro exposure {info['gp_exposure_ms']:.2f} ms)",
-                flush=True,
-            )
+            got = session_errors_ms(Path(tmp) / str(k), spec, field_modes)
+            for mode, res in zip(field_modes, got, strict=True):
+                how = "field" if mode else "no field"
+                if isinstance(res, SyncError):
+                    print(f"  {label}seed {spec.seed} ({how}): refused: {res}")
+                    errors[mode].append(float("inf"))
+                    continue
+                e, info = res
+                errors[mode].append(e)
+                print(
+                    f"  {label}seed {spec.seed} {spec.duration_s / 60:4.0f} min ({how}) drift "
+                    f"{info['drift_true']:+6.1f} ppm (est {info['drift_est']:+6.1f}): "
+                    f"{info['matches']} matches, max error {e:.3f} ms "
+                    f"(reported sd {info['sd_ms']:.2f} ms, feasible width {info['width_ms']:.1f} "
+                    f"ms, GoPro exposure {info['gp_exposure_ms']:.2f} ms)",
+                    flush=True,
+                )
     return errors
 
 
@@ -161,15 +181,23 @@ def throughput(seconds: float) -> None:
 
 
 def hard_table(seeds: int, dither_fps: float | None) -> None:
-    """The card's conditions, without and with the sync camera detuned in sync phases."""
+    """The card's conditions: the sync camera at 30 fps or detuned in sync phases, each
+    aligned with the marker's blends alone and with the timing field too."""
     rates = (None, DITHER_FPS) if dither_fps is None else (dither_fps,)
     for fps in rates:
         what = "30 fps throughout" if fps is None else f"{fps:g} fps in sync phases"
         print(f"accuracy, card's conditions (30 fps / ~60 Hz, 6 s phases), sync camera {what}:")
         errors = accuracy(
-            6.0, seeds, durations=HARD_DURATIONS_S, hard=True, label="card ", pi_sync_fps=fps
+            6.0,
+            seeds,
+            durations=HARD_DURATIONS_S,
+            hard=True,
+            label="card ",
+            field_modes=(False, True),
+            pi_sync_fps=fps,
         )
-        summarize(f"card's conditions, {what}", errors)
+        summarize(f"card's conditions, {what}, marker blends only", errors[False])
+        summarize(f"card's conditions, {what}, + timing field", errors[True])
 
 
 def summarize(name: str, errors: list[float]) -> None:
@@ -208,16 +236,16 @@ def main(argv: list[str] | None = None) -> None:
     if not args.skip_accuracy and not args.skip_easy:
         phase = 10.0 if args.quick else 15.0
         print(f"accuracy, start + end sync phases of {phase:.0f} s:")
-        summarize(f"start+end phases {phase:.0f} s", accuracy(phase, 10))
+        summarize(f"start+end phases {phase:.0f} s", accuracy(phase, 10)[True])
         if not args.quick:
             print("accuracy, start + end sync phases of 6 s:")
-            summarize("start+end phases 6 s", accuracy(6.0, 10))
+            summarize("start+end phases 6 s", accuracy(6.0, 10)[True])
             print("accuracy, start phase only (15 s; drift unknown, so it grows with length):")
-            summarize("start phase only", accuracy(15.0, 4, end_phase=False, label="1ph "))
+            summarize("start phase only", accuracy(15.0, 4, end_phase=False, label="1ph ")[True])
     if args.refresh:
         for fps in (30.0, 27.0):
             print(f"accuracy, display refresh 60 Hz, sync camera {fps:.0f} fps, 15 s phases:")
-            errors = accuracy(15.0, 4, durations=(300,), display_hz=60.0, pi_fps=fps)
+            errors = accuracy(15.0, 4, durations=(300,), display_hz=60.0, pi_fps=fps)[True]
             summarize(f"60 Hz display, {fps:.0f} fps sync camera", errors)
     if not args.skip_throughput:
         print("throughput:")

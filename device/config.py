@@ -28,7 +28,7 @@ from pydantic import (
 )
 from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
 
-from shared.manifest import SAFE_NAME_PATTERN
+from shared.manifest import SAFE_NAME_PATTERN, TimestampMark
 from shared.topics import STREAM_TOPICS
 
 DEFAULT_CONFIG_PATH = Path("/etc/vitamin/device.toml")
@@ -38,6 +38,8 @@ STATUS_FILE_NAME = ".recorder-status.json"
 
 Name = Annotated[str, StringConstraints(pattern=SAFE_NAME_PATTERN)]
 SourceKind = Literal["v4l2", "picamera2", "synthetic", "replay"]
+DETUNABLE = ("picamera2", "synthetic")  # sources whose rate can change while streaming
+SYNC_PHASE_FPS = 29.5  # the sync camera's rate in sync phases: 30 fps divides a 60 Hz refresh
 
 
 class ConfigError(ValueError):
@@ -61,7 +63,26 @@ class CameraConfig(_Strict):
     height: int = Field(default=480, gt=0, le=8192)
     fps: float = Field(default=30.0, gt=0, le=240)
     exposure_us: int | None = Field(default=None, gt=0, description="fixed exposure; None = auto")
+    phase_fps: float | None = Field(
+        default=None,
+        gt=0,
+        le=240,
+        description="the rate outside episodes, where the sync phases are (picamera2 and "
+        f"synthetic sources); default {SYNC_PHASE_FPS} for the camera named sync, so that the "
+        "page's refresh-drawn changes sweep its frames; set it to `fps` to keep one rate",
+    )
     pattern: Literal["moving", "sync"] = Field(default="moving", description="synthetic only")
+    timestamp: TimestampMark | None = Field(
+        default=None,
+        description="what the driver's timestamps mark, if not the source kind's default "
+        "(docs/contract.md, Frame timestamps)",
+    )
+    readout_us: int | None = Field(
+        default=None, ge=0, description="rolling shutter: first to last row's readout time"
+    )
+    latency_ns: int = Field(
+        default=0, description="the camera's constant lag (`vitamin-device calibrate-latency`)"
+    )
 
     @field_validator("device")
     @classmethod
@@ -82,6 +103,8 @@ class CameraConfig(_Strict):
                     f"{', '.join(STREAM_TOPICS)}"
                 )
             self.topic = STREAM_TOPICS[self.name]
+        if self.phase_fps is None and self.name == "sync" and self.source in DETUNABLE:
+            self.phase_fps = SYNC_PHASE_FPS
         if self.source == "v4l2" and not self.device:
             raise ValueError("source 'v4l2' needs `device` (a /dev/v4l/by-path/... path)")
         if self.source == "replay" and self.replay_path is None:

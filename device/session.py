@@ -15,7 +15,14 @@ from device.manifest_store import ManifestStore, StreamCounters
 from device.sources import Source
 from device.writer import DiskFree, WriterThread
 from shared.clock import SessionClock, datetime_from_ns
-from shared.manifest import ClockInfo, Episode, SessionManifest, StreamInfo, session_id_for
+from shared.manifest import (
+    DEFAULT_TIMESTAMP,
+    ClockInfo,
+    Episode,
+    SessionManifest,
+    StreamInfo,
+    session_id_for,
+)
 
 log = logging.getLogger("vitamin.session")
 
@@ -99,11 +106,23 @@ class Session:
     def start(self) -> None:
         self.store.update()
         self.writer.start()
+        self._set_rates(in_episode=False)  # a session opens with its first sync phase
         for capture in self.captures:
             capture.start()
         log.info("session %s started (%d camera(s))", self.id, len(self.captures))
 
+    def _set_rates(self, in_episode: bool) -> None:
+        """Cameras with a `phase_fps` run at it outside episodes (the sync phases: the
+        page's changes then sweep their frames) and at `fps` within them."""
+        for cam, capture in zip(self.config.cameras, self.captures, strict=True):
+            if cam.phase_fps is None or cam.phase_fps == cam.fps:
+                continue
+            fps = cam.fps if in_episode else cam.phase_fps
+            if not capture.source.set_frame_rate(fps):
+                log.warning("%s: cannot change its frame rate while streaming", cam.name)
+
     def start_episode(self, t_ns: int) -> int:
+        self._set_rates(in_episode=True)
         index = self.episodes
         self.store.update(lambda m: m.episodes.append(Episode(index=index, start_ns=t_ns)))
         self.inbox.put_event(EpisodeMark(index, "start", t_ns))
@@ -121,6 +140,7 @@ class Session:
 
         self.store.update(stop)
         self.inbox.put_event(EpisodeMark(index, "stop", t_ns))
+        self._set_rates(in_episode=False)
         log.info("episode %d stopped", index)
 
     def stop(self, reason: str) -> SessionManifest:
@@ -161,6 +181,10 @@ def _stream_info(camera: CameraConfig) -> StreamInfo:
         width=camera.width,
         height=camera.height,
         fps=camera.fps,
+        phase_fps=camera.phase_fps if camera.phase_fps != camera.fps else None,
         exposure_us=camera.exposure_us,
         source=camera.source,
+        timestamp=camera.timestamp or DEFAULT_TIMESTAMP[camera.source],
+        readout_us=camera.readout_us,
+        latency_ns=camera.latency_ns,
     )

@@ -33,6 +33,22 @@ class _Open(BaseModel):
     model_config = ConfigDict(extra="allow")
 
 
+# What a stream's frame timestamps mark (docs/contract.md, "Frame timestamps"): the first
+# row's start of exposure, its middle, its end (= the start of its readout, a CSI receiver's
+# frame start), the end of the last row's readout, or when the host got the frame's first
+# bytes (uvcvideo without the camera's clock).
+TimestampMark = Literal[
+    "exposure_start", "exposure_middle", "exposure_end", "readout_end", "transfer_start"
+]
+DEFAULT_TIMESTAMP: dict[str, TimestampMark] = {
+    "picamera2": "exposure_start",  # libcamera SensorTimestamp
+    "v4l2": "transfer_start",  # uvcvideo: host time of the frame's first USB payload
+    "synthetic": "exposure_start",
+    "replay": "exposure_start",  # the recorded stream's own times, as the synthetic ones
+}
+OLD_MANIFEST_TIMESTAMP: TimestampMark = "exposure_start"  # no `source`: what readers assumed
+
+
 class StreamInfo(_Open):
     name: Annotated[str, StringConstraints(pattern=SAFE_NAME_PATTERN)]
     topic: Annotated[str, StringConstraints(pattern=r"^/[A-Za-z0-9_/]{1,127}$")]
@@ -42,6 +58,42 @@ class StreamInfo(_Open):
     exposure_us: int | None = Field(default=None, gt=0)
     frames: int = Field(default=0, ge=0, description="frames written so far")
     drops: int = Field(default=0, ge=0, description="frames lost (sequence gaps, full queues)")
+    source: str | None = Field(default=None, description="the source kind (device config)")
+    timestamp: TimestampMark | None = Field(
+        default=None,
+        description="what each frame's timestamp marks; None: the default of its source kind "
+        "(DEFAULT_TIMESTAMP), exposure_start without one",
+    )
+    readout_us: int | None = Field(
+        default=None, ge=0, description="rolling shutter: first to last row's readout (None: 0)"
+    )
+    phase_fps: float | None = Field(
+        default=None, gt=0, le=1000, description="the rate outside episodes (sync phases)"
+    )
+    latency_ns: int = Field(
+        default=0, description="calibrated: the camera's constant lag, subtracted from its times"
+    )
+
+    @property
+    def timestamp_mark(self) -> TimestampMark:
+        if self.timestamp is not None:
+            return self.timestamp
+        return DEFAULT_TIMESTAMP.get(self.source or "", OLD_MANIFEST_TIMESTAMP)
+
+    def mid_exposure_offset_ns(self, exposure_us: float | None = None) -> int:
+        """What to add to a frame's timestamp to get the middle of the exposure of its middle
+        row (the frame's optical centre in time), from the mark, exposure and readout.
+        `exposure_us` overrides the manifest's (e.g. a frame's own); unknown: 0."""
+        e = (exposure_us if exposure_us is not None else self.exposure_us or 0) * 1000
+        r = (self.readout_us or 0) * 1000
+        to_first_row_start = {
+            "exposure_start": 0.0,
+            "exposure_middle": -e / 2,
+            "exposure_end": -e,
+            "transfer_start": -e,  # the first row read out (the transport lag: latency_ns)
+            "readout_end": -e - r,
+        }[self.timestamp_mark]
+        return round(to_first_row_start + e / 2 + r / 2) - self.latency_ns
 
 
 class ClockInfo(_Open):

@@ -49,11 +49,21 @@ from shared.manifest import (
     write_manifest,
 )
 from shared.mcapio import SegmentWriter, file_sha256
-from shared.sync_markers import FINGER_DICTIONARY, MarkerSchedule, SyncScreen, render_marker
+from shared.sync_markers import (
+    FINGER_DICTIONARY,
+    SCREEN_MODULES,
+    MarkerSchedule,
+    ShowsState,
+    SyncScreen,
+    render_marker,
+    render_screen,
+)
 from shared.topics import STREAM_TOPICS, SYNC_IMAGE
 
 SESSION_EPOCH_NS = 1_765_620_000_000_000_000  # 2025-12-13, so timestamps read like dates
-MARKER_PX = 240  # marker (with quiet zone) in screen pixels before warping
+MODULE_PX = 30  # one marker module in screen pixels before warping
+SCREEN_WHITE, SCREEN_BLACK, ROOM = 0.9, 0.02, 0.04  # linear light
+GAMMA = 2.2  # the cameras' response: code = 255 * light ** (1 / GAMMA)
 
 
 Scene = Callable[[int], np.ndarray]  # session ns -> grey frame, for the GoPro between phases
@@ -68,62 +78,62 @@ def video_rate(fps: float) -> Fraction:
 
 
 class ScreenView:
-    """The sync screen as one camera films it, integrated over an exposure."""
+    """The sync screen as one camera films it, integrated over an exposure.
+
+    Rendered in linear light (the screen's white 0.9, its black 0.02, the room 0.04),
+    integrated over the exposure (the timing field's pulse included), then through the
+    camera's response (gamma 1/2.2, as an ISP's JPEG or a GoPro's H.264 is) with noise.
+    """
 
     def __init__(
         self,
-        screen: SyncScreen,
+        screen: ShowsState,
         size: tuple[int, int],
         seed: int,
         blur: float = 0.8,
         noise: float = 3.0,
+        field: bool = True,
     ) -> None:
         self.screen = screen
         self.size = size
         self.blur = blur
+        self.field = field
         rng = np.random.default_rng(seed)
         self.homography = _pose(rng, size)
-        bank = rng.normal(0, noise, (4, size[1], size[0]))
-        self.noise_pos = [np.clip(n, 0, 255).astype(np.uint8) for n in bank]
-        self.noise_neg = [np.clip(-n, 0, 255).astype(np.uint8) for n in bank]
+        self.noise = rng.normal(0, noise, (4, size[1], size[0])).astype(np.float32)
         self.rng = rng
-        self._base = lru_cache(maxsize=6)(self._render_base)
+        self._base = lru_cache(maxsize=8)(self._render_base)
 
-    def _render_base(self, marker: int | None) -> np.ndarray:
-        canvas = np.full((MARKER_PX, round(MARKER_PX * 1.6)), 250, np.uint8)
-        if marker is not None:
-            x0 = (canvas.shape[1] - MARKER_PX) // 2
-            canvas[:, x0 : x0 + MARKER_PX] = render_marker(marker, MARKER_PX)
+    def _render_base(self, state: tuple[int | None, bool]) -> np.ndarray:
+        marker, pulse = state
+        canvas = render_screen(marker, pulse, MODULE_PX, self.field)
+        linear = SCREEN_BLACK + (SCREEN_WHITE - SCREEN_BLACK) * canvas.astype(np.float32) / 255
         warped = cv2.warpPerspective(
-            canvas, self.homography, self.size, flags=cv2.INTER_AREA, borderValue=40
+            linear, self.homography, self.size, flags=cv2.INTER_AREA, borderValue=ROOM
         )
         return cv2.GaussianBlur(warped, (0, 0), self.blur) if self.blur > 0 else warped
 
     def frame(self, t0_ns: int, t1_ns: int) -> np.ndarray:
         """Grey image of an exposure over [t0, t1) session time."""
-        bounds = [t0_ns] + [t for t, _ in self.screen.changes_between(t0_ns + 1, t1_ns)] + [t1_ns]
-        img = None
-        acc_w = 0.0
+        bounds = [t0_ns, *self.screen.state_changes_between(t0_ns + 1, t1_ns), t1_ns]
+        img = np.zeros(self.size[::-1], np.float32)
         for a, b in zip(bounds[:-1], bounds[1:], strict=True):
             w = (b - a) / max(1, t1_ns - t0_ns)
-            base = self._base(self.screen.marker_at(a))
-            if img is None:
-                img = base
-            else:
-                img = cv2.addWeighted(img, acc_w / (acc_w + w), base, w / (acc_w + w), 0)
-            acc_w += w
-        k = int(self.rng.integers(len(self.noise_pos)))
-        return cv2.subtract(cv2.add(img, self.noise_pos[k]), self.noise_neg[k])
+            img += np.float32(w) * self._base(self.screen.state_at(a))
+        code = 255 * np.power(np.clip(img, 0, 1), 1 / GAMMA)
+        code += self.noise[int(self.rng.integers(len(self.noise)))]
+        return np.clip(code + 0.5, 0, 255).astype(np.uint8)
 
 
 def _pose(rng: np.random.Generator, size: tuple[int, int]) -> np.ndarray:
     """A homography putting the screen canvas in view, turned and tilted a little."""
     w, h = size
-    sw, sh = round(MARKER_PX * 1.6), MARKER_PX
+    sw, sh = SCREEN_MODULES[0] * MODULE_PX, SCREEN_MODULES[1] * MODULE_PX
     side = h * rng.uniform(0.55, 0.7)
     angle = rng.uniform(-0.25, 0.25)
     centre = np.array([w / 2, h / 2]) + rng.uniform(-0.05, 0.05, 2) * [w, h]
-    half = np.array([[-0.8, -0.5], [0.8, -0.5], [0.8, 0.5], [-0.8, 0.5]]) * side
+    a = sw / sh / 2
+    half = np.array([[-a, -0.5], [a, -0.5], [a, 0.5], [-a, 0.5]]) * side
     half = half + rng.uniform(-0.06, 0.06, (4, 2)) * side  # perspective
     rot = np.array([[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]])
     dst = (half @ rot.T + centre).astype(np.float32)
@@ -211,12 +221,14 @@ def gopro_frames(
     seed: int,
     keep: list[tuple[int, int]] | None = None,
     scene: Scene | None = None,
+    field: bool = True,
 ) -> Iterator[tuple[int, np.ndarray]]:
     """(index, image) of GoPro frames whose session time is in one of `keep` (all if None).
 
     Away from the sync phases (0.3 s margin) `scene`, if given, draws the frame instead.
+    Without `field` the screen shows no timing field (the page before it had one).
     """
-    view = ScreenView(screen, size, seed)
+    view = ScreenView(screen, size, seed, field=field)
     phases = _phase_spans(screen)
     rate = float(video_rate(fps))
     for i in range(n_frames):
@@ -290,6 +302,7 @@ class SessionSpec:
     display_jitter_s: float = 0.0  # sd of the page's timer before the refresh picks a change up
     gopro_shutter_tagged: bool = True  # False: no shutter tag, the aligner must not know it
     pi_sync_fps: float | None = None  # the sync camera's rate during sync phases (dithering)
+    timing_field: bool = True  # the screen shows the timing field and ramp beside the marker
     episodes: tuple[tuple[float, float], ...] = ()  # (start, stop) seconds after start
 
 
@@ -303,14 +316,16 @@ class SyntheticSession:
     gopro_fps: float
     spec: SessionSpec
     episode_ns: list[tuple[int, int]] = field(default_factory=list)
+    shown: ShowsState | None = None  # the screen as displayed (refresh-drawn), None: `screen`
 
     def true_session_ns(self, gopro_s: np.ndarray) -> np.ndarray:
         return self.clock.offset_ns + self.clock.scale * np.asarray(gopro_s) * 1e9
 
 
 @dataclass(frozen=True)
-class RefreshedScreen:
-    """A `SyncScreen` as a display shows it: each change drawn at the next refresh."""
+class RefreshedScreen(ShowsState):
+    """A `SyncScreen` as a display shows it: each change drawn at the next refresh, the
+    timing field white for that one refresh."""
 
     screen: SyncScreen
     refresh_hz: float
@@ -325,6 +340,10 @@ class RefreshedScreen:
     @property
     def windows(self):
         return self.screen.windows
+
+    @property
+    def pulse_ns(self) -> int:  # type: ignore[override]
+        return round(self.period_ns)
 
     def _refresh(self, t_ns: int, up: bool) -> int:
         k = (t_ns - self.phase_ns) / self.period_ns  # refreshes fall on whole ns, so round k
@@ -397,7 +416,7 @@ def _write_mcap(
     episodes: list[tuple[int, int]],
 ) -> dict[str, int]:
     rng = random.Random(spec.seed)
-    view = ScreenView(screen, spec.pi_size, spec.seed + 1)
+    view = ScreenView(screen, spec.pi_size, spec.seed + 1, field=spec.timing_field)
     exposure_ns = round((spec.pi_exposure_us or 0.5e6 / spec.pi_fps) * 1e3)
     counts = {"sync": 0, "tactile_left": 0, "tactile_right": 0}
     tactile = {n: _tactile_jpeg(n) for n in ("tactile_left", "tactile_right")}
@@ -464,6 +483,7 @@ def generate_session(root: Path, spec: SessionSpec) -> SyntheticSession:
         exposure_s=spec.gopro_exposure_s,
         seed=spec.seed + 2,
         keep=spans,
+        field=spec.timing_field,
     )
     write_gopro_chapters(
         frames,
@@ -476,7 +496,15 @@ def generate_session(root: Path, spec: SessionSpec) -> SyntheticSession:
     )
     _write_session_manifest(raw, session_id, started_at, start_ns, spec, counts, episodes, seg)
     return SyntheticSession(
-        raw.parent, screen, clock, start_ns, n, float(video_rate(spec.gopro_fps)), spec, episodes
+        raw.parent,
+        screen,
+        clock,
+        start_ns,
+        n,
+        float(video_rate(spec.gopro_fps)),
+        spec,
+        episodes,
+        shown,
     )
 
 

@@ -45,6 +45,12 @@ class Source(ABC):
     @abstractmethod
     def close(self) -> None: ...
 
+    def set_frame_rate(self, fps: float) -> bool:
+        """Run at `fps` after the frame now due (before `open()`: from the start); thread safe.
+        The recorder detunes the sync camera outside episodes, where the sync phases are.
+        False: this source cannot change its rate while streaming (it keeps its own)."""
+        return False
+
 
 def boottime_minus_monotonic_ns() -> int:
     """CLOCK_BOOTTIME - CLOCK_MONOTONIC (time spent suspended; 0 on a Pi that never sleeps)."""

@@ -54,10 +54,22 @@ class Picamera2Source(Source):
         self._cls = picamera2_class
         self._cam: Any = None
         self._boot_offset_ns = 0
+        self._rate = fps  # the frame rate now (set_frame_rate), fps nominally
+
+    def _frame_duration(self) -> dict:
+        frame_us = int(round(1e6 / self._rate))
+        return {"FrameDurationLimits": (frame_us, frame_us)}
+
+    def set_frame_rate(self, fps: float) -> bool:
+        """libcamera applies FrameDurationLimits a few frames after `set_controls`."""
+        self._rate = fps
+        cam = self._cam
+        if cam is not None:
+            cam.set_controls(self._frame_duration())
+        return True
 
     def _controls(self) -> dict:
-        frame_us = int(round(1e6 / self.fps))
-        controls: dict = {"FrameDurationLimits": (frame_us, frame_us)}
+        controls: dict = self._frame_duration()
         if self.exposure_us is not None:
             controls.update(AeEnable=False, ExposureTime=self.exposure_us)
         return controls
@@ -81,7 +93,6 @@ class Picamera2Source(Source):
     def frames(self) -> Iterator[Frame]:
         if self._cam is None:
             raise SourceError(f"{self.name}: frames() before open()")
-        period_ns = 1e9 / self.fps
         seq, last_ts = -1, None
         while self._cam is not None:
             try:
@@ -94,6 +105,7 @@ class Picamera2Source(Source):
             finally:
                 request.release()
             ts = int(metadata["SensorTimestamp"])
+            period_ns = 1e9 / self._rate
             seq += 1 if last_ts is None else max(1, round((ts - last_ts) / period_ns))
             last_ts = ts
             yield Frame(

@@ -92,6 +92,9 @@ class SyntheticSource(Source):
         self._marker_frames: dict[int, np.ndarray] = {}
         self._encoded: list[bytes] = []
         self._t0 = 0
+        self._k0 = 0  # frame index at _t0 (the last rate change)
+        self._new_period_ns: float | None = None  # set_frame_rate's, taken at the next frame
+        self._rate_lock = threading.Lock()
 
     def open(self) -> None:
         self._check_plug()
@@ -99,9 +102,24 @@ class SyntheticSource(Source):
         if self.options.pattern == "preencoded" and not self._encoded:
             self._encoded = _preencoded(self.width, self.height, self.options)
         self._t0 = time.clock_gettime_ns(time.CLOCK_MONOTONIC)
+        self._k0 = 0
 
     def close(self) -> None:
         self._closed.set()
+
+    def set_frame_rate(self, fps: float) -> bool:
+        with self._rate_lock:
+            self._new_period_ns = 1e9 / fps
+        return True
+
+    def _due(self, k: int) -> int:
+        """When frame k is captured; a rate change counts from the frame after the last one."""
+        with self._rate_lock:
+            new, self._new_period_ns = self._new_period_ns, None
+        if new is not None and new != self._period_ns:
+            self._t0 += round((k - self._k0) * self._period_ns)
+            self._k0, self._period_ns = k, new
+        return self._t0 + round((k - self._k0) * self._period_ns)
 
     def frames(self) -> Iterator[Frame]:
         opts = self.options
@@ -110,14 +128,14 @@ class SyntheticSource(Source):
             self._check_plug()
             if opts.max_frames is not None and k >= opts.max_frames:
                 return
-            due = self._t0 + round(k * self._period_ns)
+            due = self._due(k)
             if opts.realtime:
                 now = time.clock_gettime_ns(time.CLOCK_MONOTONIC)
                 if now < due:
                     self._closed.wait(min((due - now) / 1e9, 0.1))
                     continue
                 if now - due > opts.buffers * self._period_ns:
-                    k = int((now - self._t0) // self._period_ns)  # the driver dropped these
+                    k = self._k0 + int((now - self._t0) // self._period_ns)  # dropped these
                     continue
             jitter = self._jitter.randint(-opts.jitter_ns, opts.jitter_ns) if opts.jitter_ns else 0
             captured_ns = self.clock.from_monotonic_ns(due)

@@ -118,12 +118,13 @@ def _frames_table(
 ) -> dict[str, np.ndarray]:
     session = np.asarray(sync.session_ns(gopro_t))
     table = {"gopro_frame": frame_idx, "gopro_t_s": gopro_t, "session_ns": session.astype(np.int64)}
-    for name, times in streams.items():
+    middle = session + sync.gopro.exposure_s * 1e9 / 2  # the GoPro frames' mid-exposure
+    for name, times in streams.items():  # (their mid-exposure times: see run_episodes)
         if len(times) == 0:
             continue
-        k = nearest(times.astype(np.float64), session)
+        k = nearest(times.astype(np.float64), middle)
         table[f"{name}_index"] = k.astype(np.int64)
-        table[f"{name}_dt_ms"] = (times[k] - session) / 1e6
+        table[f"{name}_dt_ms"] = (times[k] - middle) / 1e6
     return table
 
 
@@ -185,8 +186,10 @@ def run_episodes(
     end_ns = max((int(t[-1]) for t in streams.values() if len(t)), default=0)
     records = []
     (derived / EPISODE_FRAMES_DIR).mkdir(parents=True, exist_ok=True)
+    # each stream's frames at the middle of their exposure (docs/contract.md, "Frame timestamps")
+    middles = {s.name: streams[s.name] + s.mid_exposure_offset_ns() for s in manifest.streams}
     for span in episode_spans(raw, manifest, end_ns):
-        record, table = build_episode(span, sync, gopro_times, chapters, streams)
+        record, table = build_episode(span, sync, gopro_times, chapters, middles)
         if table is not None:
             save_npz(derived / record.frames_file, **table)
         records.append(record)

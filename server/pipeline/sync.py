@@ -9,12 +9,13 @@ the brackets measured from blended frames (and the GoPro's exposure when unknown
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 from pydantic import BaseModel, Field
 
-from server.pipeline import sync_exposure, sync_fit
+from server.pipeline import sync_exposure, sync_field, sync_fit
 from server.pipeline.derived import SYNC_JSON, derived_dir, save_model
 from server.pipeline.imu import gopro_shutter_s
 from server.pipeline.stage import Stage, StageContext, StageRefused
@@ -27,7 +28,7 @@ from server.pipeline.video import (
     session_gopro_files,
     tagged_shutter_s,
 )
-from shared.manifest import SessionManifest, read_manifest
+from shared.manifest import SessionManifest, StreamInfo, read_manifest
 from shared.mcapio import session_segments
 from shared.topics import SYNC_IMAGE
 
@@ -85,6 +86,9 @@ class CameraSummary(BaseModel):
     changes: int
     exposure_s: float
     exposure_source: str
+    field_changes: int = Field(
+        default=0, description="changes bracketed with the timing field beside the marker too"
+    )
 
 
 class SyncFit(BaseModel):
@@ -148,11 +152,16 @@ class SyncResult(SyncFit):
 Exposure = tuple[float, float, str]  # shortest and longest possible exposure (s), source
 
 
-def sync_exposure_s(manifest: SessionManifest) -> Exposure:
-    """The sync camera's exposure from the manifest, else anything up to its frame period."""
+def sync_stream(manifest: SessionManifest) -> StreamInfo:
     stream = next((s for s in manifest.streams if s.topic == SYNC_IMAGE), None)
     if stream is None:
         raise SyncError(f"the manifest lists no sync camera stream ({SYNC_IMAGE})")
+    return stream
+
+
+def sync_exposure_s(manifest: SessionManifest) -> Exposure:
+    """The sync camera's exposure from the manifest, else anything up to its frame period."""
+    stream = sync_stream(manifest)
     if stream.exposure_us:
         e = stream.exposure_us * 1e-6
         return e, e, "manifest exposure_us"
@@ -169,17 +178,20 @@ def gopro_exposure_s(chapters: list[Chapter]) -> Exposure:
     return 0.0, 1.0 / chapters[0].fps, "unknown: up to the frame period"
 
 
-def _summary(frames: FrameIds, changes: Changes, exposure: Exposure) -> CameraSummary:
+def _summary(
+    frames: FrameIds, changes: Changes, exposure: Exposure, field_changes: int
+) -> CameraSummary:
     return CameraSummary(
         frames=len(frames.ids),
         frames_with_marker=frames.detected,
         changes=len(changes),
         exposure_s=exposure[1],
         exposure_source=exposure[2],
+        field_changes=field_changes,
     )
 
 
-def run_sync(session_dir: Path) -> SyncResult:
+def run_sync(session_dir: Path, use_field: bool = True) -> SyncResult:
     """Detect, match and fit; write `derived/sync.json`. Raises SyncError to refuse."""
     raw = Path(session_dir) / "raw"
     manifest = read_manifest(raw)
@@ -192,9 +204,13 @@ def run_sync(session_dir: Path) -> SyncResult:
     pi_frames = detect_sync_camera(raw, SYNC_IMAGE)
     if len(pi_frames.ids) == 0:
         raise SyncError(f"no sync camera frames ({SYNC_IMAGE}) in the session")
+    # the aligner's frame time is the start of the exposure of the frame's middle row
+    stream = sync_stream(manifest)
+    shift_ns = stream.mid_exposure_offset_ns() - (stream.exposure_us or 0) * 500
+    pi_frames = replace(pi_frames, times=pi_frames.times + shift_ns)
     gp_frames = detect_gopro(chapters)
     end_s = chapters[-1].start_s + chapters[-1].duration_s
-    result = align(pi_frames, gp_frames, pi_exposure, gp_exposure, end_s)
+    result = align(pi_frames, gp_frames, pi_exposure, gp_exposure, end_s, use_field)
     result.gopro_files = [p.name for p in paths]
     save_model(derived_dir(session_dir) / SYNC_JSON, result)
     return result
@@ -211,26 +227,35 @@ def align(
     pi_exposure: Exposure,
     gp_exposure: Exposure,
     video_end_s: float | None = None,
+    use_field: bool = True,
 ) -> SyncResult:
     """The mapping from per-frame ids of both cameras (pure; raises SyncError).
 
     `video_end_s`: where the GoPro video ends (default: its last frame given), for the
-    uncertainty at the far end.
+    uncertainty at the far end. `use_field=False` ignores the timing field (to measure it).
     """
     pi_frames = distrust_bad_timestamps(pi_frames)
     ref_ns = int(pi_frames.times[0])
     pi_s = (pi_frames.times - ref_ns).astype(np.float64) * 1e-9
     pi = sync_fit.extract_changes(pi_s, pi_frames.ids, pi_exposure[:2])
+    pi_field = gp_field = 0
     if pi_frames.thumbs is not None and pi_exposure[0] == pi_exposure[1]:
-        blends = sync_exposure.blend_changes(FrameIds(pi_s, pi_frames.ids, pi_frames.thumbs))
-        pi = blends.at(pi_exposure[0])
+        frames = replace(pi_frames, times=pi_s)
+        blends = sync_exposure.blend_changes(
+            frames, _readings(frames, use_field), exposure_max_s=pi_exposure[1]
+        )
+        pi, pi_field = blends.at(pi_exposure[0]), blends.field_changes
     gp = sync_fit.extract_changes(gp_frames.times, gp_frames.ids, gp_exposure[:2])
     _require_phase(pi_frames, gp_frames, pi, gp)
     if gp_frames.thumbs is not None:
         if gp_exposure[0] != gp_exposure[1] and len(gp_frames.times) > 2:
             period = float(np.median(np.diff(gp_frames.times)))  # the clip may have gaps
             gp_exposure = (0.0, min(gp_exposure[1], period), gp_exposure[2])
-        gp, gp_exposure = _blend_brackets(pi, gp_frames, gp_exposure)
+        blends = sync_exposure.blend_changes(
+            gp_frames, _readings(gp_frames, use_field), exposure_max_s=gp_exposure[1]
+        )
+        gp, gp_exposure = _blend_brackets(pi, blends, gp_exposure)
+        gp_field = blends.field_changes
     matches, n_seen = _robust_matches(pi, gp)
     estimate_scale = _spans_drift(matches)
     try:
@@ -265,17 +290,21 @@ def align(
         phases=phases,
         phase_spread_ms=max(p.offset_ms for p in phases) - min(p.offset_ms for p in phases),
         drift_unknown_error_ms=None if estimate_scale else _drift_unknown_ms(matches, t_end),
-        sync_camera=_summary(pi_frames, pi, pi_exposure),
-        gopro=_summary(gp_frames, gp, gp_exposure),
+        sync_camera=_summary(pi_frames, pi, pi_exposure, pi_field),
+        gopro=_summary(gp_frames, gp, gp_exposure, gp_field),
     )
 
 
+def _readings(frames: FrameIds, use_field: bool) -> sync_field.FieldReadings:
+    readings = sync_field.read_field(frames.thumbs, frames.corners)
+    return readings if use_field else readings.without_fractions()
+
+
 def _blend_brackets(
-    pi: Changes, gp_frames: FrameIds, exposure: Exposure
+    pi: Changes, blends: sync_exposure.BlendChanges, exposure: Exposure
 ) -> tuple[Changes, Exposure]:
     """The GoPro's changes bracketed by its blends (see `sync_exposure`), at its exposure,
     or, when that is unknown, at the exposure the blends say."""
-    blends = sync_exposure.blend_changes(gp_frames)
     if exposure[0] == exposure[1]:
         return blends.at(exposure[0]), exposure
     longest_s = exposure[1]
@@ -287,7 +316,9 @@ def _blend_brackets(
     try:
         first = sync_fit.fit_intervals(matches, _spans_drift(matches), JITTER_TOL_S)
         ip, ig = sync_exposure.matched(pi, guess, matches.take(first.inliers))
-        e = sync_exposure.estimate_exposure(pi, ip, blends, ig, longest_s)
+        e = sync_exposure.fit_exposure(pi, ip, blends, ig, longest_s)
+        if e is None:
+            e = sync_exposure.estimate_exposure(pi, ip, blends, ig, longest_s, longest_s / 2)
     except (FitError, ValueError) as exc:
         raise SyncError(f"the GoPro's exposure could not be estimated: {exc}") from exc
     return blends.at(e), (e, e, f"estimated from {blends.blended} blended changes")
@@ -373,7 +404,7 @@ def distrust_bad_timestamps(frames: FrameIds) -> FrameIds:
     bad = np.zeros(len(frames.ids), bool)
     bad[1:-1] = r[:-1] & r[1:]
     ids = np.where(bad, NO_ID, frames.ids).astype(np.int32)
-    return FrameIds(frames.times, ids, frames.thumbs)
+    return replace(frames, ids=ids)
 
 
 def refresh_lock_warnings(frames: FrameIds) -> list[str]:

@@ -29,7 +29,7 @@ from shared.sync_markers import SYNC_ID_MAX, SYNC_ID_MIN
 NO_ID = -1
 DETECT_WIDTH = 480  # px: the GoPro frame is downscaled to this width for detection
 SYNC_CAMERA_WIDTH = 640  # the sync camera (640x480) is detected at full size
-THUMB_WIDTH = 96  # px: kept per densely decoded GoPro frame to measure blends
+THUMB_WIDTH = 160  # px: kept per densely decoded frame to measure blends and the field
 
 
 @dataclass(frozen=True)
@@ -41,6 +41,8 @@ class FrameIds:
     # small images for blend fractions, by frame index: an (n, h, w) uint8 array, or a dict
     # holding only the frames detected densely (the sync camera's)
     thumbs: np.ndarray | dict[int, np.ndarray] | None = None
+    # the marker's four corners in thumbnail pixels (ArUco order), of the frames that showed one
+    corners: dict[int, np.ndarray] | None = None
 
     @property
     def detected(self) -> int:
@@ -60,11 +62,21 @@ def make_detector() -> cv2.aruco.ArucoDetector:
 
 def frame_id(detector: cv2.aruco.ArucoDetector, gray: np.ndarray) -> int:
     """The single sync-marker id in `gray`, or NO_ID (none, or several different ones)."""
-    _, ids, _ = detector.detectMarkers(gray)
+    return detect_marker(detector, gray)[0]
+
+
+def detect_marker(
+    detector: cv2.aruco.ArucoDetector, gray: np.ndarray
+) -> tuple[int, np.ndarray | None]:
+    """(id, its 4x2 corners in `gray`'s pixels) of the single sync marker, or (NO_ID, None)."""
+    corners, ids, _ = detector.detectMarkers(gray)
     if ids is None:
-        return NO_ID
-    found = {int(i) for i in ids.ravel() if SYNC_ID_MIN <= int(i) <= SYNC_ID_MAX}
-    return found.pop() if len(found) == 1 else NO_ID
+        return NO_ID, None
+    found = [(int(i), c) for i, c in zip(ids.ravel(), corners, strict=True)
+             if SYNC_ID_MIN <= int(i) <= SYNC_ID_MAX]  # fmt: skip
+    if len({i for i, _ in found}) != 1:
+        return NO_ID, None
+    return found[0][0], np.asarray(found[0][1], np.float32).reshape(4, 2)
 
 
 def downscale(gray: np.ndarray, width: int = DETECT_WIDTH) -> np.ndarray:
@@ -89,13 +101,17 @@ class _SparseScan:
         self.ids: list[int] = []
         self.jpegs: dict[int, bytes] = {}
         self.thumbs: dict[int, np.ndarray] = {}
+        self.corners: dict[int, np.ndarray] = {}
 
     def _id(self, jpeg: bytes, index: int) -> int:
         gray = downscale(
             simplejpeg.decode_jpeg(jpeg, colorspace="GRAY")[:, :, 0], SYNC_CAMERA_WIDTH
         )
         self.thumbs[index] = thumbnail(gray)
-        return frame_id(self.detector, gray)
+        marker, corners = detect_marker(self.detector, gray)
+        if corners is not None:
+            self.corners[index] = corners * (THUMB_WIDTH / gray.shape[1])
+        return marker
 
     def add(self, jpeg: bytes) -> None:
         i = len(self.ids)
@@ -133,8 +149,9 @@ def detect_sync_camera(raw_dir: Path, topic: str, scan_every: int = 8) -> FrameI
     rank = np.empty_like(order)
     rank[order] = np.arange(len(order))
     thumbs = {int(rank[i]): t for i, t in scan.thumbs.items()}
+    corners = {int(rank[i]): c for i, c in scan.corners.items()}
     return FrameIds(
-        np.asarray(times, np.int64)[order], np.asarray(scan.ids, np.int32)[order], thumbs
+        np.asarray(times, np.int64)[order], np.asarray(scan.ids, np.int32)[order], thumbs, corners
     )
 
 
@@ -148,14 +165,17 @@ def _detect_frames(frames, width: int, workers: int, thumbs: bool = False) -> Fr
     With `thumbs`, a `thumbnail` of every frame is kept too."""
     local = threading.local()
 
-    def work(gray: np.ndarray) -> tuple[int, np.ndarray | None]:
+    def work(gray: np.ndarray) -> tuple[int, np.ndarray | None, np.ndarray | None]:
         if not hasattr(local, "detector"):
             local.detector = make_detector()
         small = downscale(gray, width)
-        return frame_id(local.detector, small), thumbnail(small) if thumbs else None
+        marker, corners = detect_marker(local.detector, small)
+        if corners is not None:
+            corners = corners * (THUMB_WIDTH / small.shape[1])
+        return marker, thumbnail(small) if thumbs else None, corners
 
     times: list[float] = []
-    out: list[tuple[int, np.ndarray | None]] = []
+    out: list[tuple[int, np.ndarray | None, np.ndarray | None]] = []
     pending: deque = deque()
     with ThreadPoolExecutor(workers) as pool:
         for frame in frames:
@@ -164,9 +184,10 @@ def _detect_frames(frames, width: int, workers: int, thumbs: bool = False) -> Fr
             pending.append(pool.submit(work, frame.gray))
             times.append(frame.time_s)
         out.extend(f.result() for f in pending)
-    ids = np.asarray([i for i, _ in out], np.int32)
-    kept = np.stack([t for _, t in out]) if thumbs and out else None
-    return FrameIds(np.asarray(times, np.float64), ids, kept)
+    ids = np.asarray([i for i, _, _ in out], np.int32)
+    kept = np.stack([t for _, t, _ in out]) if thumbs and out else None
+    corners = {k: c for k, (_, _, c) in enumerate(out) if c is not None} if thumbs else None
+    return FrameIds(np.asarray(times, np.float64), ids, kept, corners)
 
 
 def marker_spans(keys: FrameIds) -> list[tuple[float, float]]:

@@ -1,12 +1,21 @@
-"""The GoPro's exposure from the blends it filmed, when no telemetry or tag gives it.
+"""Brackets of each marker change from the frames around it, linear in the exposure.
 
 A frame exposed over [s, s + e] while the marker changed at c shows the fraction
 a = clip((s + e - c) / e, 0, 1) of the new marker. Measured against the pure frames either
 side (a least-squares projection of the thumbnail), a blend says c = s + e (1 - a); a pure
-old frame says c >= s + e, a pure new one c <= s. So each change's bracket is
-`[s_lo + e w_lo, s_hi + e w_hi]`, linear in the unknown exposure e, and the exposure that
-lets the most brackets agree with the sync camera's (the max-margin linear program over
-offset, drift and e) is the estimate. Without blends, e and the offset cannot be told apart.
+old frame says c >= s + e, a pure new one c <= s. The timing field beside the marker
+(`sync_field`: white for the one refresh [c, c + T] in which the marker changes) adds, for
+the same frames and the ones after: its fraction f of white is the overlap of the exposure
+with [c, c + T] over e, so a frame before the pulse ends says c = s + e (1 - f) (as the
+marker does) and one after the change c = s - T + e f, or, fully white, c in
+[s + e - T, s]: a bracket of T - e from a single frame, where the marker alone leaves a
+frame period. Every such statement is a row `c >= s + e w` or `c <= s + e w`, linear in the
+exposure e; a change's bracket is the tightest of its rows (the field's rows are dropped
+for a change they contradict: a refresh the browser skipped).
+
+When the GoPro's exposure is not known, the exposure that lets the most brackets agree
+with the sync camera's (the max-margin linear program over offset, drift and e) is the
+estimate. Without blends, e and the offset cannot be told apart.
 """
 
 from __future__ import annotations
@@ -17,101 +26,242 @@ import numpy as np
 from scipy.optimize import linprog
 
 from server.pipeline.sync_detect import NO_ID, FrameIds
+from server.pipeline.sync_field import NO_FIELD, FieldReadings
 from server.pipeline.sync_fit import MAX_GAP_S, Changes, Matches
 
 PURE = 0.1  # a blend fraction within this of 0 or 1 counts as a pure frame
 FRACTION_SD = 0.05  # error of a measured blend fraction (noise, compression): widens brackets
+FIELD_SD = 0.05  # error of a measured field fraction
+PULSE_S = 1 / 60  # how long the field stays white: one refresh of the card's ~60 Hz display
+
+
+@dataclass(frozen=True)
+class Rows:
+    """Statements `c >= s + e w` (lower rows) or `c <= s + e w` (upper) about change `change`."""
+
+    change: np.ndarray
+    s: np.ndarray
+    w: np.ndarray
+    field: np.ndarray  # bool: from the timing field
+
+    @classmethod
+    def of(cls, rows: list[tuple[int, float, float, bool]]) -> Rows:
+        if not rows:
+            return cls(np.zeros(0, int), np.zeros(0), np.zeros(0), np.zeros(0, bool))
+        c, s, w, f = zip(*rows, strict=True)
+        return cls(np.asarray(c, int), np.asarray(s, float), np.asarray(w, float),
+                   np.asarray(f, bool))  # fmt: skip
+
+    def take(self, mask: np.ndarray) -> Rows:
+        return Rows(self.change[mask], self.s[mask], self.w[mask], self.field[mask])
 
 
 @dataclass(frozen=True)
 class BlendChanges:
-    """GoPro changes whose bracket is [s_lo + e w_lo, s_hi + e w_hi] for exposure e (s)."""
+    """Changes `old` -> `new`, each bracketed by its rows for any exposure e (s)."""
 
-    s_lo: np.ndarray
-    w_lo: np.ndarray
-    s_hi: np.ndarray
-    w_hi: np.ndarray
+    lo: Rows
+    hi: Rows
     old: np.ndarray
     new: np.ndarray
     blended: int  # changes with at least one frame that is neither pure
+    field_changes: int = 0  # changes with rows from the timing field
+    points: Rows | None = None  # the blends themselves: c = s + e w (no widening)
+
+    def _bounds(self, exposure_s: float, field: bool) -> tuple[np.ndarray, np.ndarray]:
+        n = len(self.old)
+        lo, hi = np.full(n, -np.inf), np.full(n, np.inf)
+        for rows, out, fn in ((self.lo, lo, np.maximum), (self.hi, hi, np.minimum)):
+            k = rows.field <= field
+            fn.at(out, rows.change[k], rows.s[k] + exposure_s * rows.w[k])
+        return lo, hi
+
+    def contradicted(self, exposure_s: float) -> np.ndarray:
+        """Mask of changes whose field rows leave no room at `exposure_s`."""
+        lo, hi = self._bounds(exposure_s, True)
+        return lo > hi
+
+    def rows_at(self, exposure_s: float) -> tuple[Rows, Rows]:
+        """The rows, less the field's for changes they contradict at `exposure_s`."""
+        bad = self.contradicted(exposure_s)
+        return tuple(r.take(~(r.field & bad[r.change])) for r in (self.lo, self.hi))
 
     def at(self, exposure_s: float) -> Changes:
-        """The brackets for `exposure_s`, each side widened by the fraction's error."""
-        lo = self.s_lo + exposure_s * (self.w_lo - FRACTION_SD)
-        hi = self.s_hi + exposure_s * (self.w_hi + FRACTION_SD)
-        return Changes(lo, hi, self.old, self.new)
+        """The brackets for `exposure_s` (the field's rows where they agree with the rest)."""
+        lo, hi = self._bounds(exposure_s, True)
+        m_lo, m_hi = self._bounds(exposure_s, False)
+        bad = lo > hi
+        return Changes(np.where(bad, m_lo, lo), np.where(bad, m_hi, hi), self.old, self.new)
 
 
-def _fraction(thumbs: np.ndarray, j: int, old: np.ndarray, d: np.ndarray) -> float:
+def _pixels(readings: FieldReadings, th, j: int, linear: bool, keep: np.ndarray) -> np.ndarray:
+    """Frame j's thumbnail as a vector (in light when `linear`), the field's pixels left out."""
+    x = readings.linearize(j, th[j]) if linear else th[j].astype(np.float32)
+    return x.ravel()[keep]
+
+
+def _fraction(img: np.ndarray, old: np.ndarray, d: np.ndarray) -> float:
     dd = float(np.dot(d, d))
     if dd <= 0:
         return 0.5
-    return float(np.clip(np.dot(thumbs[j].ravel().astype(np.float32) - old, d) / dd, 0, 1))
+    return float(np.clip(np.dot(img.ravel() - old, d) / dd, 0, 1))
 
 
-def blend_changes(frames: FrameIds) -> BlendChanges:
-    """Exposure-linear brackets of every id change (the changes `extract_changes` takes)."""
+def blend_changes(
+    frames: FrameIds,
+    readings: FieldReadings = NO_FIELD,
+    exposure_max_s: float = np.inf,
+    pulse_s: float = PULSE_S,
+) -> BlendChanges:
+    """Exposure-linear brackets of every id change (the changes `extract_changes` takes).
+
+    `readings`: the timing field's fractions by frame (none: the marker's blends alone);
+    they are used only while the exposure cannot exceed the pulse (`exposure_max_s`).
+    """
     if frames.thumbs is None:
         raise ValueError("blend brackets need the frames' thumbnails")
     ids, t, th = frames.ids, frames.times, frames.thumbs
+    n_frames = len(ids)
+    has = (lambda j: j in th) if isinstance(th, dict) else (lambda j: 0 <= j < n_frames)
+    use_field = bool(readings.fraction) and exposure_max_s <= pulse_s * 1.01  # a 59.94 fps frame
+    period = float(np.median(np.diff(t))) if n_frames > 2 else pulse_s
+    after = int(np.ceil(pulse_s / period)) + 1 if period > 0 else 0
     seen = np.flatnonzero(ids != NO_ID)
-    rows = []
+    lo_rows: list[tuple[int, float, float, bool]] = []
+    hi_rows: list[tuple[int, float, float, bool]] = []
+    points: list[tuple[int, float, float, bool]] = []
+    olds, news, blended, with_field = [], [], 0, 0
     for p, q in zip(seen[:-1], seen[1:], strict=True):
         if ids[p] == ids[q] or t[q] - t[p] > MAX_GAP_S:
             continue
-        if any(j not in th for j in range(p, q + 1)) if isinstance(th, dict) else False:
+        if any(not has(j) for j in range(p, q + 1)):
             continue  # a frame between them was not decoded
         ref_o = p - 1 if p > 0 and ids[p - 1] == ids[p] else p
-        ref_n = q + 1 if q + 1 < len(ids) and ids[q + 1] == ids[q] else q
-        old = th[ref_o].ravel().astype(np.float32)
-        d = th[ref_n].ravel().astype(np.float32) - old
-        a = {j: _fraction(th, j, old, d) for j in range(p, q + 1)}
+        ref_n = q + 1 if q + 1 < n_frames and ids[q + 1] == ids[q] else q
+        window = [q + k for k in range(1, after + 1)
+                  if q + k < n_frames and has(q + k) and ids[q + k] in (ids[q], NO_ID)
+                  and t[q + k] - t[q] <= pulse_s + 1.5 * period]  # fmt: skip
+        frames_j = list(range(p, q + 1)) + window
+        linear = all(j in readings.knots for j in [ref_o, ref_n, *frames_j])
+        mask = readings.field_mask(ref_o, th[ref_o].shape)
+        keep = np.ones(th[ref_o].size, bool) if mask is None else mask.ravel()
+        old = _pixels(readings, th, ref_o, linear, keep)
+        d = _pixels(readings, th, ref_n, linear, keep) - old
+        a = {j: _fraction(_pixels(readings, th, j, linear, keep), old, d) for j in range(p, q + 1)}
+        i = len(olds)
         lo = [j for j in a if a[j] < 1 - PURE]
         hi = [j for j in a if a[j] > PURE]
         j_lo, j_hi = (max(lo) if lo else p), (min(hi) if hi else q)
-        w_lo = 1 - a[j_lo] if lo else 0.5
-        w_hi = 1 - a[j_hi] if hi else 0.5
-        blended = any(PURE <= x <= 1 - PURE for x in a.values())
-        rows.append((t[j_lo], w_lo, t[j_hi], w_hi, ids[p], ids[q], blended))
-    if not rows:
-        empty = np.zeros(0)
-        return BlendChanges(empty, empty, empty, empty, empty.astype(int), empty.astype(int), 0)
-    s_lo, w_lo, s_hi, w_hi, old, new, bl = map(np.asarray, zip(*rows, strict=True))
-    return BlendChanges(s_lo.astype(float), w_lo, s_hi.astype(float), w_hi, old, new, int(bl.sum()))
+        lo_rows.append((i, t[j_lo], (1 - a[j_lo] if lo else 0.5) - FRACTION_SD, False))
+        hi_rows.append((i, t[j_hi], (1 - a[j_hi] if hi else 0.5) + FRACTION_SD, False))
+        blend = any(PURE <= x <= 1 - PURE for x in a.values())
+        points += [(i, t[j], 1 - x, False) for j, x in a.items() if PURE <= x <= 1 - PURE]
+        n_field = len(lo_rows) + len(hi_rows)
+        for j in frames_j if use_field else ():
+            f = readings.fraction.get(j)
+            if f is None:
+                continue
+            new = j > q or a[j] >= 1 - PURE
+            if not new:  # the pulse had not ended: its start c = s + e (1 - f)
+                lo_rows.append((i, t[j], 1 - f - FIELD_SD, True))
+                if f >= PURE:
+                    hi_rows.append((i, t[j], 1 - f + FIELD_SD, True))
+            else:  # after the change: the pulse's end c + T = s + e f
+                if f >= PURE:
+                    lo_rows.append((i, t[j] - pulse_s, f - FIELD_SD, True))
+                if f <= 1 - PURE:
+                    hi_rows.append((i, t[j] - pulse_s, f + FIELD_SD, True))
+            if PURE <= f <= 1 - PURE:
+                blend = True
+                points.append((i, t[j] - pulse_s, f, True) if new else (i, t[j], 1 - f, True))
+        with_field += len(lo_rows) + len(hi_rows) > n_field
+        blended += blend
+        olds.append(ids[p])
+        news.append(ids[q])
+    return BlendChanges(
+        Rows.of(lo_rows), Rows.of(hi_rows), np.asarray(olds, int), np.asarray(news, int),
+        blended, with_field, Rows.of(points),
+    )  # fmt: skip
 
 
 OUTLIER_MS = 0.5  # a match the least-violation exposure violates by more is left out
 
 
 def estimate_exposure(
-    pi: Changes, ip: np.ndarray, gp: BlendChanges, ig: np.ndarray, max_s: float
+    pi: Changes, ip: np.ndarray, gp: BlendChanges, ig: np.ndarray, max_s: float, guess_s: float
 ) -> float:
-    """Exposure (s) maximising the smallest slack of every matched pair's overlap, after
+    """Exposure (s) maximising the smallest slack of every matched pair's rows, after
     leaving out the matches that the least-L1-violation (offset, drift, exposure) violates.
 
-    Variables (ms): offset o, drift u (ppm, about the GoPro brackets' centre), exposure e in
+    Variables (ms): offset o, drift u (ppm, about the GoPro rows' centre), exposure e in
     [0, max_s]. A GoPro time b maps to o + b + u 1e-6 (b - centre); the scale's effect on
-    e (< 1e-3 of it) is ignored.
+    e (< 1e-3 of it) is ignored. The GoPro's rows are those consistent at `guess_s`.
     """
+    lo, hi = gp.rows_at(guess_s)
     a_lo, a_hi = pi.lo[ip] * 1e3, pi.hi[ip] * 1e3
-    b_lo, b_hi = gp.s_lo[ig] * 1e3, gp.s_hi[ig] * 1e3
-    w_lo, w_hi = gp.w_lo[ig] - FRACTION_SD, gp.w_hi[ig] + FRACTION_SD
-    centre = float(np.mean(b_lo))
-    k_lo, k_hi = (b_lo - centre) * 1e-6, (b_hi - centre) * 1e-6
-    n = len(ip)
-    ones = np.ones(n)
-    # mapped GoPro lo <= Pi hi ; Pi lo <= mapped GoPro hi
-    a_ub = np.concatenate([np.stack([ones, k_lo, w_lo], 1), np.stack([-ones, -k_hi, -w_hi], 1)])
-    b_ub = np.concatenate([a_hi - b_lo, b_hi - a_lo])
+    centre = float(np.mean(np.concatenate([lo.s, hi.s]))) * 1e3
+    row_match, a_rows, b_rows = [], [], []
+    for k, g in enumerate(ig):
+        for rows, sign in ((lo, 1.0), (hi, -1.0)):
+            sel = rows.change == g
+            s_ms, w_ms = rows.s[sel] * 1e3, rows.w[sel]
+            # lower row: o + s + u k + e w <= a_hi ; upper row: a_lo <= o + s + u k + e w
+            bound = a_hi[k] - s_ms if sign > 0 else s_ms - a_lo[k]
+            kk = (s_ms - centre) * 1e-6
+            a_rows.append(sign * np.stack([np.ones_like(s_ms), kk, w_ms], 1))
+            b_rows.append(bound)
+            row_match.append(np.full(len(s_ms), k))
+    a_ub, b_ub = np.concatenate(a_rows), np.concatenate(b_rows)
+    owner = np.concatenate(row_match)
+    n = len(ig)
     bounds = [(None, None), (-1000, 1000), (0, max_s * 1e3)]
-    slack = np.concatenate([-np.eye(n), -np.eye(n)])
+    slack = np.zeros((len(a_ub), n))
+    slack[np.arange(len(a_ub)), owner] = -1
     x = _solve(np.r_[0, 0, 0, np.ones(n)], np.hstack([a_ub, slack]), b_ub,
                bounds + [(0, None)] * n)  # fmt: skip
-    keep = np.tile(x[3:] <= OUTLIER_MS, 2)
+    keep = x[3:][owner] <= OUTLIER_MS
     a_ub, b_ub = a_ub[keep], b_ub[keep]
     x = _solve([0, 0, 0, -1], np.hstack([a_ub, np.ones((len(a_ub), 1))]), b_ub,
                bounds + [(None, None)])  # fmt: skip
     return float(x[2]) * 1e-3
+
+
+def fit_exposure(
+    pi: Changes, ip: np.ndarray, gp: BlendChanges, ig: np.ndarray, max_s: float
+) -> float | None:
+    """Exposure (s) by weighted least squares of every GoPro blend of a matched change whose
+    sync-camera bracket is narrow (NARROW_S: itself a blend, or the timing field's) against
+    that bracket's centre: o + u k + e w = pi centre - s, each weighted by the bracket's
+    width (uniform: width^2 / 12) plus the blend's own error; matches off by more than 3 sd
+    (and OUTLIER_MS) are left out once. None: fewer than MIN_POINTS such blends, or a
+    solution outside [0, max_s]."""
+    pts = gp.points
+    if pts is None or not len(pts.change):
+        return None
+    narrow = (pi.hi[ip] - pi.lo[ip]) <= NARROW_S
+    where = {int(g): k for k, g in enumerate(ig) if narrow[k]}
+    sel = np.array([int(c) in where for c in pts.change])
+    k = np.array([where[int(c)] for c in pts.change[sel]], int)
+    if len(k) < MIN_POINTS:
+        return None
+    s_ms, w = pts.s[sel] * 1e3, pts.w[sel]
+    mid = (pi.lo[ip][k] + pi.hi[ip][k]) * 0.5e3
+    var = ((pi.hi[ip][k] - pi.lo[ip][k]) * 1e3) ** 2 / 12 + (FIELD_SD * max_s * 1e3) ** 2 / 3
+    centre = float(np.mean(s_ms))
+    a = np.stack([np.ones_like(s_ms), (s_ms - centre) * 1e-6, w], 1)
+    b = mid - s_ms
+    keep = np.ones(len(b), bool)
+    for _ in range(2):
+        sw = 1 / np.sqrt(var[keep])
+        x, *_ = np.linalg.lstsq(a[keep] * sw[:, None], b[keep] * sw, rcond=None)
+        res = np.abs(a @ x - b)
+        keep = res <= np.maximum(3 * np.sqrt(var), OUTLIER_MS)
+    e = float(x[2]) * 1e-3
+    return e if 0 <= e <= max_s else None
+
+
+MIN_POINTS = 10  # blends of matched changes needed to fit the exposure
+NARROW_S = 0.003  # sync-camera brackets at most this wide take part in the fit
 
 
 def _solve(c, a_ub, b_ub, bounds) -> np.ndarray:

@@ -1,7 +1,10 @@
 """`vitamin-server sync-video OUT.mp4`: the /sync marker sequence as a video for a phone or
 tablet (H.264, plays anywhere). Each frame shows the marker the schedule has on screen at
-the frame's time, as large as the frame allows, on white; changes land on frame
-boundaries, at the random dwell times of `MarkerSchedule` (never a fixed period).
+the frame's time, as large as the frame allows, on white, with the timing field (white in
+the frame where the marker changes) and the reference ramp beside it, as the /sync page
+draws them (`shared.sync_markers.screen_image`); changes land on frame boundaries, at the
+random dwell times of `MarkerSchedule` (never a fixed period). Play it at 60 fps and at its
+own size (a scaled video blurs the ramp's dither in the display's gamma, not in light).
 """
 
 from __future__ import annotations
@@ -10,9 +13,8 @@ from fractions import Fraction
 from pathlib import Path
 
 import av
-import numpy as np
 
-from shared.sync_markers import MarkerSchedule, render_marker
+from shared.sync_markers import MarkerSchedule, screen_image
 
 
 def render_sync_video(
@@ -30,7 +32,6 @@ def render_sync_video(
     if duration_s <= 0 or fps <= 0:
         raise ValueError("duration_s and fps must be positive")
     schedule = MarkerSchedule.generate(duration_s, seed, dwell_ms)
-    side = min(w, h)
     out = Path(out)
     rate = Fraction(fps).limit_denominator(1001)
     container = av.open(str(out), mode="w")
@@ -39,14 +40,11 @@ def render_sync_video(
         cc = stream.codec_context  # (PyAV 19 deprecates these on the stream)
         cc.width, cc.height, cc.pix_fmt = w, h, "yuv420p"
         cc.options = {"preset": "veryfast", "crf": "18"}
-        canvas = np.full((h, w), 255, np.uint8)
-        y0, x0 = (h - side) // 2, (w - side) // 2
         shown = None
         for i in range(int(duration_s * fps)):
             marker = schedule.marker_at(round(i / fps * 1e9))
-            if marker != shown:
-                canvas[y0 : y0 + side, x0 : x0 + side] = render_marker(marker, side)
-                shown = marker
+            canvas = screen_image(marker, marker != shown, (w, h))  # the field: one frame
+            shown = marker
             frame = av.VideoFrame.from_ndarray(canvas, format="gray").reformat(format="yuv420p")
             frame.pts, frame.time_base = i, 1 / rate
             container.mux(stream.encode(frame))

@@ -57,6 +57,9 @@ class FakePicamera2:
     def start(self) -> None:
         self.calls.append("start")
 
+    def set_controls(self, controls: dict) -> None:
+        self.calls.append(f"set_controls({controls})")
+
     def capture_request(self) -> FakeRequest:
         self.calls.append("capture_request")
         try:
@@ -128,6 +131,22 @@ def test_adapter_follows_picamera2_api_and_converts_timestamps():
     rgb = simplejpeg.decode_jpeg(frames[0].jpeg, colorspace="RGB")
     assert rgb.shape == (480, 640, 3)
     assert rgb[..., 0].mean() > 240 and rgb[..., 2].mean() < 15  # red stays red
+
+
+def test_frame_rate_changes_through_frame_duration_limits():
+    """Before `open()` the rate goes into the configuration; while streaming into
+    `set_controls` (what the recorder does at each sync phase's start and end)."""
+    FakePicamera2.recording = _recording(time.clock_gettime_ns(time.CLOCK_BOOTTIME), skip=-1)
+    FakePicamera2.instances = []
+    clock = SessionClock.start()
+    source = Picamera2Source("sync", 0, 640, 480, 30, clock, picamera2_class=FakePicamera2)
+    assert source.set_frame_rate(29.5)
+    source.open()
+    cam = FakePicamera2.instances[0]
+    assert cam.config["controls"] == {"FrameDurationLimits": (33898, 33898)}
+    assert source.set_frame_rate(30.0)
+    assert cam.calls[-1] == "set_controls({'FrameDurationLimits': (33333, 33333)})"
+    source.close()
 
 
 def test_missing_picamera2_is_a_clear_error(monkeypatch):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -18,7 +19,8 @@ from server.pipeline.sync import (
     run_sync,
 )
 from server.pipeline.sync_detect import FrameIds, detect_gopro, detect_sync_camera
-from server.pipeline.sync_exposure import blend_changes
+from server.pipeline.sync_exposure import FRACTION_SD, blend_changes
+from server.pipeline.sync_field import read_field
 from server.pipeline.sync_fit import Mapping, Matches
 from server.pipeline.video import probe_chapters, session_gopro_files
 from shared.topics import SYNC_IMAGE
@@ -305,4 +307,33 @@ def test_warns_when_the_gopro_locks_to_the_display():
     assert gopro_lock_warnings(_blocks(blend=True), 39) == []
     measured = blend_changes(_blocks(blend=True))
     assert measured.blended == 39
-    assert np.allclose(measured.w_lo, 0.6, atol=0.02)  # the change came 0.6 e into the frame
+    assert measured.field_changes == 0 and not measured.lo.field.any()  # no field in view
+    # the change came 0.6 e into the frame (the row is widened by the fraction's error)
+    assert np.allclose(measured.lo.w, 0.6 - FRACTION_SD, atol=0.02)
+
+
+def test_timing_field_narrows_the_locked_sync_camera_brackets(tmp_path):
+    """30 fps against a 60 Hz refresh: every change falls at the same phase of the sync
+    camera's frames. The field (white for the change's refresh) brackets each change to the
+    refresh minus the exposure instead of a frame gap, and the brackets hold the truth."""
+    spec = SessionSpec(
+        seed=5, duration_s=8.0, phase_s=6.0, end_phase=False, pi_exposure_us=10_000,
+        display_hz=60.0, pi_size=(640, 480), tactile=False,
+    )  # fmt: skip
+    session = generate_session(tmp_path, spec)
+    frames = detect_sync_camera(session.session_dir / "raw", SYNC_IMAGE)
+    ref = int(frames.times[0])
+    frames = replace(frames, times=(frames.times - ref) * 1e-9)
+    readings = read_field(frames.thumbs, frames.corners)
+    assert len(readings.fraction) >= frames.detected  # every frame near a marker
+    truth = [(t - ref) * 1e-9 for t, _ in session.shown.changes_between(0, 2**62)]
+    widths = {}
+    for name, got in (("marker", readings.without_fractions()), ("field", readings)):
+        blends = blend_changes(frames, got, exposure_max_s=0.010)
+        changes = blends.at(0.010)
+        true = np.array([min(truth, key=lambda t, c=c: abs(t - c)) for c in changes.lo])
+        assert np.all(changes.lo <= true + 2e-4) and np.all(true <= changes.hi + 2e-4), name
+        widths[name] = float(np.median(changes.hi - changes.lo))
+    assert blends.field_changes > 0.9 * len(changes)
+    assert widths["field"] < 0.45 * widths["marker"], widths
+    assert widths["field"] < (1 / 60 - 0.010) * 1.25

@@ -1,8 +1,11 @@
 """The /sync marker page: served bits equal OpenCV's dictionary, and in real headless
-Chromium the page shows changing DICT_4X4_1000 markers that OpenCV reads."""
+Chromium the page shows changing DICT_4X4_1000 markers that OpenCV reads, with the timing
+field white in the change's refresh only and the reference ramp beside it, read by the
+aligner's own reader exactly as it reads the `sync-video` renderer's frames."""
 
 from __future__ import annotations
 
+import base64
 import time
 
 import cv2
@@ -10,8 +13,42 @@ import httpx
 import numpy as np
 import pytest
 
-from server.pipeline.sync_detect import frame_id, make_detector
+from server.pipeline.sync_detect import detect_marker, frame_id, make_detector
+from server.pipeline.sync_field import read_frame
+from server.pipeline.sync_video import render_sync_video
+from server.pipeline.video import iter_gray_frames, probe_chapters
+from shared.sync_markers import RAMP_LEVELS
 from synth.live import start_server
+
+# In the change's refresh (and only then) the page's canvas shows the field white: captured
+# from a requestAnimationFrame callback, which runs after the page drew that refresh.
+CAPTURE_PULSE = """() => new Promise((resolve) => {
+  const out = {};
+  function step() {
+    const p = document.body.dataset.pulse;
+    if (p !== undefined && !(p in out)) {
+      out[p] = [document.getElementById("screen").toDataURL("image/png"),
+                document.body.dataset.markerId];
+    }
+    if ("0" in out && "1" in out) resolve(out); else requestAnimationFrame(step);
+  }
+  requestAnimationFrame(step);
+})"""
+
+
+def read_screen(gray: np.ndarray) -> tuple[int, float, np.ndarray]:
+    """(marker id, field fraction, ramp code values) as the aligner reads a frame."""
+    marker, corners = detect_marker(make_detector(), gray)
+    assert corners is not None, "no marker"
+    got = read_frame(gray, corners)
+    assert got is not None, "the ramp is not readable"
+    return marker, *got
+
+
+def assert_ramp(knots: np.ndarray) -> None:
+    # dithered cells: their mean code value is the fraction of white (of the black-to-white
+    # range: H.264 decodes to 16-235)
+    assert np.allclose((knots - knots[0]) / (knots[-1] - knots[0]), RAMP_LEVELS, atol=0.04), knots
 
 
 @pytest.fixture(scope="module")
@@ -65,3 +102,32 @@ def test_chromium_shows_changing_markers_opencv_reads(browser, server_url):
     # the hint tells what to do; the page asks for fullscreen on click
     assert "Click for fullscreen" in page.inner_text("#hint")
     page.close()
+
+
+@pytest.mark.browser
+def test_chromium_timing_field_is_white_in_the_change_refresh_only(browser, server_url):
+    page = browser.new_page(viewport={"width": 640, "height": 360})
+    page.goto(server_url + "/sync")
+    page.wait_for_function("document.body.dataset.pulse !== undefined", timeout=60_000)
+    shots = page.evaluate(CAPTURE_PULSE)
+    for pulse, (url, marker_id) in shots.items():
+        png = base64.b64decode(url.split(",", 1)[1])
+        gray = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_GRAYSCALE)
+        marker, fraction, knots = read_screen(gray)
+        assert marker == int(marker_id)
+        assert fraction == pytest.approx(1.0 if pulse == "1" else 0.0, abs=0.02), pulse
+        assert_ramp(knots)
+    page.close()
+
+
+def test_sync_video_draws_the_page_layout(tmp_path):
+    """The renderer, kept in step with the page: the field white in each change's frame."""
+    out = render_sync_video(tmp_path / "sync.mp4", 1.0, seed=2, size=(640, 360), fps=60.0)
+    shown, pulses = None, []
+    for frame in iter_gray_frames(probe_chapters([out])):
+        marker, fraction, knots = read_screen(frame.gray)
+        assert_ramp(knots)
+        assert fraction == pytest.approx(1.0 if marker != shown else 0.0, abs=0.05)
+        pulses.append(marker != shown)
+        shown = marker
+    assert 6 <= sum(pulses) <= 13  # a change every 80-160 ms
