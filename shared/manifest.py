@@ -41,7 +41,7 @@ TimestampMark = Literal[
     "exposure_start", "exposure_middle", "exposure_end", "readout_end", "transfer_start"
 ]
 DEFAULT_TIMESTAMP: dict[str, TimestampMark] = {
-    "picamera2": "exposure_start",  # libcamera SensorTimestamp
+    "picamera2": "exposure_end",  # SensorTimestamp: the CSI receiver's frame start
     "v4l2": "transfer_start",  # uvcvideo: host time of the frame's first USB payload
     "synthetic": "exposure_start",
     "replay": "exposure_start",  # the recorded stream's own times, as the synthetic ones

@@ -408,13 +408,18 @@ def distrust_bad_timestamps(frames: FrameIds) -> FrameIds:
 
 
 def refresh_lock_warnings(frames: FrameIds) -> list[str]:
-    """A warning when the sync camera's frame period is a multiple of a display refresh.
+    """A warning when the sync camera's frame period in the sync phases is a multiple of a
+    display refresh.
 
     The page changes markers at the display's refresh; at 30 fps against 60 Hz every change
     falls at the same phase of the camera's frames, so the camera's brackets do not dither
     and a bias of up to a quarter of its frame period can remain that no fit can see.
     """
-    period = float(np.median(np.diff(frames.times))) * 1e-9 if len(frames.times) > 2 else 0.0
+    # the period in the sync phases (frames showing a marker): the recorder detunes it there
+    shown = frames.ids != NO_ID
+    both = shown[1:] & shown[:-1]
+    d = np.diff(frames.times)[both] if both.sum() > 2 else np.diff(frames.times)
+    period = float(np.median(d)) * 1e-9 if len(d) > 1 else 0.0
     out = []
     for hz in (60.0, 59.94, 120.0, 50.0):
         k = period * hz
@@ -423,7 +428,7 @@ def refresh_lock_warnings(frames: FrameIds) -> list[str]:
                 f"the sync camera's frame period ({period * 1e3:.2f} ms) is {round(k)} refreshes "
                 f"of a {hz:g} Hz display: changes drawn on refresh do not dither against its "
                 "frames, which can bias the alignment by several ms; run it at a rate that "
-                "does not divide the refresh (e.g. 29.5 fps)"
+                "does not divide the refresh (the recorder's default: `phase_fps` 29.5)"
             )
             break
     return out

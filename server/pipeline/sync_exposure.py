@@ -247,8 +247,11 @@ def fit_exposure(
     s_ms, w = pts.s[sel] * 1e3, pts.w[sel]
     mid = (pi.lo[ip][k] + pi.hi[ip][k]) * 0.5e3
     var = ((pi.hi[ip][k] - pi.lo[ip][k]) * 1e3) ** 2 / 12 + (FIELD_SD * max_s * 1e3) ** 2 / 3
-    centre = float(np.mean(s_ms))
-    a = np.stack([np.ones_like(s_ms), (s_ms - centre) * 1e-6, w], 1)
+    # one offset per sync phase (the drift within a phase is < 0.3 ms at 100 ppm), one e
+    order = np.argsort(s_ms)
+    phase = np.empty(len(s_ms), int)
+    phase[order] = np.concatenate([[0], np.cumsum(np.diff(s_ms[order]) > PHASE_GAP_S * 1e3)])
+    a = np.column_stack([np.eye(phase.max() + 1)[phase], w])
     b = mid - s_ms
     keep = np.ones(len(b), bool)
     for _ in range(2):
@@ -256,12 +259,13 @@ def fit_exposure(
         x, *_ = np.linalg.lstsq(a[keep] * sw[:, None], b[keep] * sw, rcond=None)
         res = np.abs(a @ x - b)
         keep = res <= np.maximum(3 * np.sqrt(var), OUTLIER_MS)
-    e = float(x[2]) * 1e-3
+    e = float(x[-1]) * 1e-3
     return e if 0 <= e <= max_s else None
 
 
 MIN_POINTS = 10  # blends of matched changes needed to fit the exposure
 NARROW_S = 0.003  # sync-camera brackets at most this wide take part in the fit
+PHASE_GAP_S = 5.0  # blends further apart than this belong to different sync phases
 
 
 def _solve(c, a_ub, b_ub, bounds) -> np.ndarray:

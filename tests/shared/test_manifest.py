@@ -13,6 +13,7 @@ from typer.testing import CliRunner
 from device.cli import app
 from shared.manifest import (
     SessionManifest,
+    StreamInfo,
     is_segment_name,
     is_session_id,
     manifest_json_schema,
@@ -60,6 +61,27 @@ def test_design_example_parses_and_keeps_unknown_fields(tmp_path):
     write_manifest(tmp_path, manifest)
     again = read_manifest(tmp_path)
     assert again == manifest and again.model_extra == {"firmware": {"board": "pi5"}}
+
+
+def test_what_timestamps_mark_old_manifests_and_defaults():
+    """An old manifest (no `timestamp`, no `source`) keeps the aligner's old reading: start
+    of exposure; a source kind's default applies when only `source` is given."""
+    old = parse_manifest(json.dumps(EXAMPLE).encode()).streams[0]
+    assert old.timestamp is None and old.timestamp_mark == "exposure_start"
+    assert old.mid_exposure_offset_ns() == 1_000_000  # + half the 2 ms exposure
+    base = {"name": "s", "topic": "/s", "width": 8, "height": 8, "fps": 30, "exposure_us": 2000}
+    pi = StreamInfo(**base, source="picamera2")
+    assert pi.timestamp_mark == "exposure_end" and pi.mid_exposure_offset_ns() == -1_000_000
+    uvc = StreamInfo(**base, source="v4l2", latency_ns=3_000_000)
+    assert uvc.timestamp_mark == "transfer_start"
+    assert uvc.mid_exposure_offset_ns() == -1_000_000 - 3_000_000
+    rolling = StreamInfo(**base, timestamp="readout_end", readout_us=10_000)
+    assert rolling.mid_exposure_offset_ns() == -2_000_000 - 10_000_000 + 1_000_000 + 5_000_000
+    assert StreamInfo(**base, source="picamera2", timestamp="exposure_start").timestamp_mark == (
+        "exposure_start"
+    )  # the manifest's own word wins
+    with pytest.raises(ValidationError):
+        StreamInfo(**base, timestamp="whenever")
 
 
 @pytest.mark.parametrize(

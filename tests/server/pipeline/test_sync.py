@@ -73,7 +73,7 @@ def test_one_phase_says_drift_unknown(one_phase):
 
 
 def _shifted(frames: FrameIds, shift_ns: int) -> FrameIds:
-    return FrameIds(frames.times + shift_ns, frames.ids, frames.thumbs)
+    return replace(frames, times=frames.times + shift_ns)
 
 
 def test_any_coarse_offset(two_phase):
@@ -92,7 +92,7 @@ def test_robust_to_missed_and_spurious_detections(two_phase):
     ids[spurious] = rng.integers(100, 1000, spurious.sum())
     missed = rng.random(len(ids)) < 0.10
     ids[missed] = -1
-    gp = FrameIds(two_phase.gp.times, ids, two_phase.gp.thumbs)
+    gp = replace(two_phase.gp, ids=ids)
     result = align(two_phase.pi, gp, PI_EXPOSURE, GP_EXPOSURE)
     assert np.abs(frame_errors_ms(result, two_phase.session)).max() < MAX_ERROR_MS
 
@@ -129,7 +129,7 @@ def test_refuses_contradicting_phases(two_phase):
     """The GoPro's second phase 200 ms off its first (a frame gap between chapters)."""
     times = two_phase.gp.times.copy()
     times[times > times[-1] / 2] += 0.2
-    gp = FrameIds(times, two_phase.gp.ids, two_phase.gp.thumbs)
+    gp = replace(two_phase.gp, times=times)
     with pytest.raises(SyncError, match="contradict"):
         align(two_phase.pi, gp, PI_EXPOSURE, GP_EXPOSURE)
 
@@ -180,6 +180,11 @@ def test_warns_when_the_sync_camera_is_locked_to_the_display_refresh():
     ids = np.full(200, -1, np.int32)
     assert "does not divide the refresh" in refresh_lock_warnings(FrameIds(period_30, ids))[0]
     assert refresh_lock_warnings(FrameIds(period_27, ids)) == []
+    # 30 fps in episodes, detuned to 29.5 fps where the markers show (the sync phases)
+    detuned = np.concatenate([period_30[:150], period_30[149] + np.arange(1, 51) * 33_898_305])
+    shown = np.where(np.arange(200) >= 150, 100 + np.arange(200) // 4, -1).astype(np.int32)
+    assert refresh_lock_warnings(FrameIds(detuned, shown)) == []
+    assert refresh_lock_warnings(FrameIds(period_30, shown))  # not detuned: warned
 
 
 def test_refreshed_screen_draws_changes_on_refresh(one_phase):
