@@ -53,7 +53,7 @@ def hard_fields(seed: int, **overrides) -> dict:
 
 
 def session_errors_ms(
-    root: Path, spec: SessionSpec, field_modes: tuple[bool, ...] = (True,)
+    root: Path, spec: SessionSpec, field_modes: tuple[bool, ...] = (False,)
 ) -> list[tuple[float, dict] | SyncError]:
     """Per way of aligning (with or without the timing field's rows): the session's error."""
     session = generate_session(root, spec)
@@ -91,7 +91,7 @@ def accuracy(
     label: str = "",
     durations: tuple[int, ...] = DURATIONS_S,
     hard: bool = False,
-    field_modes: tuple[bool, ...] = (True,),
+    field_modes: tuple[bool, ...] = (False,),
     **spec_fields,
 ) -> dict[bool, list[float]]:
     """Errors per seed for each of `field_modes` (aligned with / without the field's rows)."""
@@ -236,16 +236,16 @@ def main(argv: list[str] | None = None) -> None:
     if not args.skip_accuracy and not args.skip_easy:
         phase = 10.0 if args.quick else 15.0
         print(f"accuracy, start + end sync phases of {phase:.0f} s:")
-        summarize(f"start+end phases {phase:.0f} s", accuracy(phase, 10)[True])
+        summarize(f"start+end phases {phase:.0f} s", accuracy(phase, 10)[False])
         if not args.quick:
             print("accuracy, start + end sync phases of 6 s:")
-            summarize("start+end phases 6 s", accuracy(6.0, 10)[True])
+            summarize("start+end phases 6 s", accuracy(6.0, 10)[False])
             print("accuracy, start phase only (15 s; drift unknown, so it grows with length):")
-            summarize("start phase only", accuracy(15.0, 4, end_phase=False, label="1ph ")[True])
+            summarize("start phase only", accuracy(15.0, 4, end_phase=False, label="1ph ")[False])
     if args.refresh:
         for fps in (30.0, 27.0):
             print(f"accuracy, display refresh 60 Hz, sync camera {fps:.0f} fps, 15 s phases:")
-            errors = accuracy(15.0, 4, durations=(300,), display_hz=60.0, pi_fps=fps)[True]
+            errors = accuracy(15.0, 4, durations=(300,), display_hz=60.0, pi_fps=fps)[False]
             summarize(f"60 Hz display, {fps:.0f} fps sync camera", errors)
     if not args.skip_throughput:
         print("throughput:")

@@ -1,9 +1,12 @@
 """CSI cameras through picamera2 (only on a Raspberry Pi; the import is optional).
 
-Each request's `SensorTimestamp` (libcamera: ns on CLOCK_BOOTTIME) is moved to
-CLOCK_MONOTONIC and then to the session clock; `ExposureTime` (us) travels with the
-frame. libcamera gives no driver sequence number, so the sequence is counted in frame
-periods from the timestamps: a frame the pipeline dropped still shows as a gap. Raw
+Each request's `SensorTimestamp` (libcamera: ns on CLOCK_BOOTTIME; on a Pi the CSI
+receiver's frame start, i.e. the end of the first row's exposure: docs/contract.md, "Frame
+timestamps") is moved to CLOCK_MONOTONIC and then to the session clock; `ExposureTime`
+(us) travels with the frame. `set_frame_rate` sets `FrameDurationLimits` while streaming
+(the recorder detunes the sync camera outside episodes). libcamera gives no driver
+sequence number, so the sequence is counted in frame periods from the timestamps: a frame
+the pipeline dropped still shows as a gap. Raw
 RGB is encoded once with simplejpeg (the Pi 5 has no hardware JPEG encoder).
 """
 

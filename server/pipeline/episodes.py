@@ -219,7 +219,7 @@ def _run(ctx: StageContext) -> str:
 
 STAGE = Stage(
     name="episodes",
-    version=1,
+    version=2,  # 2: streams matched mid-exposure to mid-exposure
     run=_run,
     inputs=session_inputs,
     outputs=(EPISODES_JSON, EPISODE_FRAMES_DIR),

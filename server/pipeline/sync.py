@@ -3,8 +3,11 @@
 session time (ns) = offset_ns + scale * gopro_video_seconds * 1e9 (docs/contract.md,
 "Processing outputs"). With sync phases at the start and the end of a
 session the scale (drift) is estimated; with one phase it is 1 and `drift_known` is false.
-See `sync_fit` for how the marker changes constrain the mapping and `sync_exposure` for
-the brackets measured from blended frames (and the GoPro's exposure when unknown).
+See `sync_fit` for how the marker changes constrain the mapping, `sync_exposure` for
+the brackets measured from blended frames (and the GoPro's exposure when unknown) and
+`sync_field` for the ramp beside the marker that linearises those blends. The sync
+camera's times are first moved to the start of its middle row's exposure from what the
+manifest says they mark (docs/contract.md, "Frame timestamps").
 """
 
 from __future__ import annotations
@@ -191,7 +194,7 @@ def _summary(
     )
 
 
-def run_sync(session_dir: Path, use_field: bool = True) -> SyncResult:
+def run_sync(session_dir: Path, use_field: bool = False) -> SyncResult:
     """Detect, match and fit; write `derived/sync.json`. Raises SyncError to refuse."""
     raw = Path(session_dir) / "raw"
     manifest = read_manifest(raw)
@@ -227,12 +230,14 @@ def align(
     pi_exposure: Exposure,
     gp_exposure: Exposure,
     video_end_s: float | None = None,
-    use_field: bool = True,
+    use_field: bool = False,
 ) -> SyncResult:
     """The mapping from per-frame ids of both cameras (pure; raises SyncError).
 
     `video_end_s`: where the GoPro video ends (default: its last frame given), for the
-    uncertainty at the far end. `use_field=False` ignores the timing field (to measure it).
+    uncertainty at the far end. The frames' ramp (beside the marker) linearises their
+    blends; `use_field` also takes the timing field's rows (measured, not kept: see
+    docs/benchmarks.md, "Alignment").
     """
     pi_frames = distrust_bad_timestamps(pi_frames)
     ref_ns = int(pi_frames.times[0])
@@ -557,7 +562,7 @@ def _run(ctx: StageContext) -> str:
 
 STAGE = Stage(
     name="sync",
-    version=3,  # 3: brackets from measured blends, GoPro exposure estimated
+    version=4,  # 4: blends linearised by the ramp, timestamps moved per the manifest
     run=_run,
     inputs=session_inputs,
     outputs=(SYNC_JSON,),

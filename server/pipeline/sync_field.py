@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from scipy.interpolate import PchipInterpolator
 
 from shared.sync_markers import (
     FIELD_BOX,
@@ -65,7 +66,7 @@ class FieldReadings:
         """`image` (frame j's thumbnail) in light, through frame j's ramp (as is without one)."""
         img = image.astype(np.float32)
         k = self.knots.get(j)
-        return img if k is None else np.interp(img, k, RAMP_LEVELS).astype(np.float32)
+        return img if k is None else _light(img, k).astype(np.float32)
 
 
 NO_FIELD = FieldReadings({}, {}, {})
@@ -104,7 +105,13 @@ def read_frame(thumb: np.ndarray, corners: np.ndarray) -> tuple[float, np.ndarra
         return None
     if np.any(np.diff(knots) <= 0) or knots[-1] - knots[0] < MIN_CONTRAST:
         return None
-    return float(np.interp(field, knots, RAMP_LEVELS)), knots
+    return _light(field, knots), knots
+
+
+def _light(code, knots: np.ndarray):
+    """Code value(s) -> light through the ramp: a monotone cubic through its knots (a
+    camera's response curves between them; straight lines would bias blends near black)."""
+    return np.clip(PchipInterpolator(knots, RAMP_LEVELS, extrapolate=True)(code), 0, 1)
 
 
 def read_field(thumbs, corners: dict[int, np.ndarray] | None) -> FieldReadings:
