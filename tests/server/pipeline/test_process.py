@@ -12,6 +12,7 @@ import pytest
 from server.pipeline.episodes import stream_times
 from server.pipeline.process import ProcessingError, process_session, render_summary_text
 from server.pipeline.video import frame_times, probe_chapters, session_gopro_files
+from shared.manifest import read_manifest
 from synth.gopro_session import write_gripper_config
 
 MAX_ERROR_S = 0.003
@@ -90,10 +91,14 @@ def test_tactile_frames_matched_to_gopro_frames(processed):
     assert len(table["gopro_frame"]) == n
     aligned = sync["offset_ns"] + sync["scale"] * table["gopro_t_s"] * 1e9
     assert np.all(np.abs(table["session_ns"] - aligned) < 1000)
-    # brute force: the nearest tactile frame of every GoPro frame
-    brute = np.abs(left[None, :].astype(np.float64) - aligned[:, None]).argmin(axis=1)
+    # brute force: the nearest tactile frame of every GoPro frame, mid-exposure to
+    # mid-exposure (docs/contract.md, "Frame timestamps")
+    stream = next(s for s in read_manifest(raw).streams if s.name == "tactile_left")
+    middle = aligned + sync["gopro"]["exposure_s"] * 1e9 / 2
+    left_mid = left.astype(np.float64) + stream.mid_exposure_offset_ns()
+    brute = np.abs(left_mid[None, :] - middle[:, None]).argmin(axis=1)
     assert np.array_equal(table["tactile_left_index"], brute)
-    dt = (left[brute] - aligned) / 1e6
+    dt = (left_mid[brute] - middle) / 1e6
     assert np.allclose(table["tactile_left_dt_ms"], dt, atol=1e-3)
     rng = episode["streams"]["tactile_left"]
     inside = (left >= episode["start_ns"]) & (left <= episode["stop_ns"])
