@@ -20,7 +20,7 @@ from server.job_kinds import JOB_KINDS
 from server.jobs import EmbeddedExecutor, Executor
 from server.sessions import release_unfinished_checks
 from server.storage import DataRoot
-from server.web import exports_page, pages, runs_page, sync_page
+from server.web import exports_page, jobs_page, pages, runs_page, sync_page
 
 log = logging.getLogger(__name__)
 
@@ -32,10 +32,20 @@ def _make_executor(settings: ServerSettings, catalog: Catalog, root: DataRoot) -
         from server.jobs_ray import RayExecutor  # the scale extra
 
         return RayExecutor(
-            catalog, root, JOB_KINDS, settings.ray_address, lease_s=settings.job_lease_s
+            catalog,
+            root,
+            JOB_KINDS,
+            settings.ray_address,
+            lease_s=settings.job_lease_s,
+            cancel_grace_s=settings.job_cancel_grace_s,
         )
     return EmbeddedExecutor(
-        catalog, root, JOB_KINDS, workers=settings.job_workers, lease_s=settings.job_lease_s
+        catalog,
+        root,
+        JOB_KINDS,
+        workers=settings.job_workers,
+        lease_s=settings.job_lease_s,
+        cancel_grace_s=settings.job_cancel_grace_s,
     )
 
 
@@ -76,6 +86,7 @@ def create_app(settings: ServerSettings | None = None, executor: Executor | None
     app.mount("/static", pages.static, name="static")
     app.include_router(sync_page.router)
     app.include_router(exports_page.router)
+    app.include_router(jobs_page.router)
     app.include_router(runs_api.router)
     app.include_router(runs_page.router)
 

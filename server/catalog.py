@@ -62,8 +62,13 @@ class UploadState(StrEnum):
 class JobState(StrEnum):
     QUEUED = "queued"
     RUNNING = "running"
+    CANCELLING = "cancelling"  # asked to stop; `lease_until` is then the kill deadline
     DONE = "done"
     FAILED = "failed"
+    CANCELLED = "cancelled"
+
+
+FINISHED_JOB_STATES = (JobState.DONE, JobState.FAILED, JobState.CANCELLED)
 
 
 class Base(DeclarativeBase):
@@ -106,6 +111,7 @@ class FileRow(Base):
     state: Mapped[str] = mapped_column(String(16), default=FileState.PENDING)
     accepted_at: Mapped[float | None] = mapped_column(Float, nullable=True)
     meta_json: Mapped[str | None] = mapped_column(Text, nullable=True)  # GoPro metadata
+    check_until: Mapped[float | None] = mapped_column(Float, nullable=True)  # CHECKING's lease
 
 
 class Upload(Base):
@@ -139,6 +145,7 @@ class Job(Base):
     started_at: Mapped[float | None] = mapped_column(Float, nullable=True)
     finished_at: Mapped[float | None] = mapped_column(Float, nullable=True)
     params_json: Mapped[str | None] = mapped_column(Text, nullable=True)
+    worker: Mapped[str | None] = mapped_column(String(64), nullable=True)  # "host:pid" running it
 
 
 def make_engine(url: str) -> Engine:

@@ -1,5 +1,5 @@
-"""`vitamin-server`: serve, import, token, process, sync-video, slam, export, dataset, train,
-policy."""
+"""`vitamin-server`: serve, import, token, job, process, sync-video, slam, export, dataset,
+train, policy."""
 
 from __future__ import annotations
 
@@ -21,6 +21,8 @@ slam_app = typer.Typer(help="SLAM tools (docs/slam.md)", no_args_is_help=True)
 app.add_typer(slam_app, name="slam")
 policy_app = typer.Typer(help="Trained policies", no_args_is_help=True)
 app.add_typer(policy_app, name="policy")
+job_app = typer.Typer(help="Background jobs (docs/pipeline.md, Jobs)", no_args_is_help=True)
+app.add_typer(job_app, name="job")
 err = Console(stderr=True)
 
 
@@ -107,6 +109,43 @@ def _catalog(settings: ServerSettings):
     catalog = Catalog(settings.resolved_database_url())
     catalog.migrate()
     return catalog
+
+
+@job_app.command("list")
+def job_list(data: Path | None = DataOpt) -> None:
+    """The latest jobs: id, kind, state, progress, session, message."""
+    from sqlalchemy import select
+
+    from server.catalog import Job
+
+    catalog = _catalog(_settings(data))
+    with catalog.session() as db:
+        for j in db.scalars(select(Job).order_by(Job.id.desc()).limit(50)):
+            first = j.message.splitlines()[0] if j.message else ""
+            typer.echo(f"{j.id:>6}  {j.kind:<8}  {j.state:<10}  {j.progress:4.0%}  "
+                       f"{j.session_id or '-'}  {first}")  # fmt: skip
+
+
+@job_app.command("cancel")
+def job_cancel(
+    job_id: int = typer.Argument(..., help="the job's id (`job list`, the web pages)"),
+    data: Path | None = DataOpt,
+) -> None:
+    """Cancel a job: a queued one at once, a running one within the grace period (the
+    server running it stops it; VITAMIN_JOB_CANCEL_GRACE_S)."""
+    from server.job_kinds import JOB_KINDS
+    from server.jobs import JobError, cancel_job
+    from server.storage import DataRoot
+
+    settings = _settings(data)
+    catalog = _catalog(settings)
+    try:
+        state = cancel_job(
+            catalog, DataRoot(settings.data), JOB_KINDS, job_id, settings.job_cancel_grace_s
+        )
+    except JobError as exc:
+        _fail(str(exc))
+    typer.echo(f"job {job_id} {state}")
 
 
 @app.command("import")

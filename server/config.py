@@ -25,6 +25,9 @@ class ServerSettings(BaseSettings):
     job_workers: int = Field(2, ge=1, le=64)
     job_lease_s: float = Field(60.0, gt=0)
     job_max_attempts: int = Field(3, ge=1)
+    job_cancel_grace_s: float = Field(
+        30.0, gt=0, description="a cancelled job that does not stop by then is killed"
+    )
     executor: Literal["embedded", "ray"] = Field(
         "embedded", description="where jobs run: a process pool here, or a Ray cluster"
     )

@@ -10,14 +10,23 @@ from __future__ import annotations
 from server.catalog import FileKind
 from server.jobs import JobContext, JobError, JobKind, KindTable
 
+_PARTIALS = "server.exports.jobs:remove_dead_partials"  # what a killed export leaves
+
 JOB_KINDS: KindTable = {
     "ingest": "server.pipeline.ingest:run_job",
     "process": JobKind("server.job_kinds:run_process", follows="ingest", needs=(FileKind.GOPRO,)),
-    "export": "server.exports.jobs:run_export_job",
+    "export": JobKind("server.exports.jobs:run_export_job", on_cancel=_PARTIALS),
     # named datasets grow with every processed session that matches them
-    "dataset": JobKind("server.exports.jobs:run_dataset_job", follows="process"),
+    "dataset": JobKind(
+        "server.exports.jobs:run_dataset_job", follows="process", on_cancel=_PARTIALS
+    ),
     # a GPU where the cluster has one (server.jobs_ray); the embedded executor ignores it
-    "train": JobKind("server.trainers.runs:run_job", cpus=2, gpus=1),
+    "train": JobKind(
+        "server.trainers.runs:run_job",
+        cpus=2,
+        gpus=1,
+        on_cancel="server.trainers.runs:after_cancel",
+    ),
 }
 
 

@@ -10,6 +10,12 @@ does not import it: the executor is handed its table).
 A kind may follow another (`JobKind.follows`): when a job of the followed kind is done for
 a verified session, the follow-ups whose needed files (`JobKind.needs`) the session holds
 are queued; a follow-up is queued again when such a file arrives later.
+
+A job is cancelled by `cancel_job` (docs/pipeline.md, "Jobs"): a queued one at once; a
+running one is marked `cancelling` with a deadline (the grace period) in its lease. Its
+next progress report raises `JobCancelled` in the job, which unwinds it (its `finally`
+blocks clean up) and records it `cancelled`; a worker that does not report by the deadline
+is killed by the executor that runs it. A cancelled job queues no follow-ups.
 """
 
 from __future__ import annotations
@@ -18,6 +24,8 @@ import importlib
 import json
 import logging
 import multiprocessing
+import os
+import socket
 import threading
 import traceback
 from collections.abc import Callable, Mapping
@@ -31,6 +39,7 @@ from sqlalchemy import select, update
 from sqlalchemy.orm import Session as DbSession
 
 from server.catalog import (
+    FINISHED_JOB_STATES,
     Catalog,
     FileRow,
     FileState,
@@ -50,6 +59,26 @@ class JobError(RuntimeError):
     """A job cannot do its work; the message is shown to the user."""
 
 
+class UnknownJob(JobError):
+    """No job has that id."""
+
+
+class JobFinished(JobError):
+    """The job has already ended: nothing is left to cancel."""
+
+
+class JobCancelled(BaseException):  # noqa: N818 (a signal, like KeyboardInterrupt)
+    """Raised in a job by `JobContext.progress` once the job is asked to stop.
+
+    A BaseException, as KeyboardInterrupt is: a job's `except Exception` does not turn it
+    into a failure, and its `finally` blocks run (an export removes its partial folder)."""
+
+
+def worker_id() -> str:
+    """How `jobs.worker` names the process running a job: "host:pid"."""
+    return f"{socket.gethostname()}:{os.getpid()}"
+
+
 @dataclass(frozen=True)
 class JobKind:
     """A job kind: its function, and what it follows.
@@ -65,6 +94,10 @@ class JobKind:
     cpus: float = 1.0
     gpus: float = 0.0
     memory_mb: int = 0
+    # "module:function(root: DataRoot, params: dict)", run by the server after a job of
+    # this kind was cancelled without its own code unwinding (queued, killed, worker lost):
+    # it removes what such a worker leaves behind.
+    on_cancel: str | None = None
 
 
 KindTable = Mapping[str, "str | JobKind"]  # a plain "module:function" is a kind that follows none
@@ -85,9 +118,14 @@ class JobQueue:
     kinds: KindTable
     max_attempts: int = 3
     wake: Callable[[], None] = lambda: None
+    cancel_grace_s: float = 30.0
 
     def add(self, db: DbSession, kind: str, session_id: str | None, **params: Any) -> Job:
         return enqueue(db, kind, session_id, self.max_attempts, params or None)
+
+    def cancel(self, catalog: Catalog, root: DataRoot, job_id: int) -> None:
+        cancel_job(catalog, root, self.kinds, job_id, self.cancel_grace_s)
+        self.wake()
 
 
 class Executor(Protocol):
@@ -151,8 +189,60 @@ class JobContext:
 
 
 def resolve(kinds: KindTable, kind: str) -> Callable[[JobContext], str]:
-    module, _, attr = job_kind(kinds, kind).run.partition(":")
+    return _function(job_kind(kinds, kind).run)
+
+
+def _function(name: str) -> Callable:
+    module, _, attr = name.partition(":")
     return getattr(importlib.import_module(module), attr)
+
+
+def cancel_job(
+    catalog: Catalog, root: DataRoot, kinds: KindTable, job_id: int, grace_s: float
+) -> str:
+    """Cancel a job: a queued one at once, a running one within `grace_s` (its next progress
+    report stops it; its executor kills it after the deadline). Returns the new state.
+
+    Raises UnknownJob, or JobFinished for a job that has already ended. Asking again while
+    it is `cancelling` changes nothing."""
+    for _ in range(3):  # a queued job may be claimed between the read and the write
+        with catalog.session() as db:
+            job = db.get(Job, job_id)
+            if job is None:
+                raise UnknownJob(f"no job {job_id}")
+            state = JobState(job.state)
+            if state in FINISHED_JOB_STATES:
+                raise JobFinished(f"job {job_id} has already ended: {state}")
+            if state == JobState.CANCELLING:
+                return state
+            t = now()
+            if state == JobState.QUEUED:
+                values = {"state": JobState.CANCELLED, "finished_at": t,
+                          "message": "cancelled before it started"}  # fmt: skip
+            else:
+                values = {"state": JobState.CANCELLING, "lease_until": t + grace_s,
+                          "message": "cancelling"}  # fmt: skip
+            guard = (Job.id == job_id) & (Job.state == state)
+            changed = db.execute(update(Job).where(guard).values(**values)).rowcount
+            kind, params = job.kind, json.loads(job.params_json) if job.params_json else {}
+        if changed:
+            log.info("job %d %s by request", job_id, values["state"])
+            if values["state"] == JobState.CANCELLED:
+                run_cancel_hook(kinds, root, job_id, kind, params)
+            return values["state"]
+    raise JobError(f"job {job_id} changed state while being cancelled; ask again")
+
+
+def run_cancel_hook(
+    kinds: KindTable, root: DataRoot, job_id: int, kind: str, params: dict[str, Any]
+) -> None:
+    """The kind's `on_cancel`, for a job whose own code did not unwind; never raises."""
+    try:
+        hook = job_kind(kinds, kind).on_cancel
+        if hook:
+            _function(hook)(root, params)
+    except Exception:
+        log.exception("job %d: the clean-up after its cancel failed", job_id)
 
 
 def queue_followers(
@@ -218,8 +308,12 @@ def work_on_job(job_id: int, db_url: str, data_root: str, lease_s: float, kinds:
     catalog = _catalog(db_url)
     with catalog.session() as db:
         job = db.get(Job, job_id)
-        kind, session_id = job.kind, job.session_id
+        kind, session_id, state = job.kind, job.session_id, job.state
         params = json.loads(job.params_json) if job.params_json else {}
+        job.worker = worker_id()
+    if state == JobState.CANCELLING:  # cancelled between its claim and its start
+        _finish(catalog, job_id, JobState.CANCELLED, "cancelled before it started", None)
+        return
     stop = threading.Event()
     beat = threading.Thread(target=_heartbeat, args=(catalog, job_id, lease_s, stop), daemon=True)
     beat.start()
@@ -228,6 +322,8 @@ def work_on_job(job_id: int, db_url: str, data_root: str, lease_s: float, kinds:
     try:
         message = resolve(kinds, kind)(ctx) or "done"
         _finish(catalog, job_id, JobState.DONE, message, None, kinds)
+    except JobCancelled as exc:
+        _finish(catalog, job_id, JobState.CANCELLED, str(exc) or "cancelled", None)
     except Exception as exc:  # the job's own failure: record it, do not retry
         reason = str(exc) or type(exc).__name__
         log.debug("job %d failed:\n%s", job_id, traceback.format_exc())
@@ -247,23 +343,33 @@ def _heartbeat(catalog: Catalog, job_id: int, lease_s: float, stop: threading.Ev
 
 
 class _Reporter:
-    """Writes progress to the catalog, at most twice a second."""
+    """Writes progress to the catalog, at most twice a second, and raises `JobCancelled`
+    once the job is `cancelling`. A report of 1.0 (the job is complete; an export sends it
+    after its rename) never raises: the job then ends `done`."""
 
     def __init__(self, catalog: Catalog, job_id: int, lease_s: float) -> None:
         self.catalog, self.job_id, self.lease_s = catalog, job_id, lease_s
         self._last = 0.0
+        self._cancelled = False
 
     def __call__(self, fraction: float, message: str) -> None:
+        if self._cancelled and fraction < 1.0:
+            raise JobCancelled("cancelled by request")
         t = now()
         if t - self._last < 0.5 and fraction < 1.0:
             return
         self._last = t
         with self.catalog.session() as db:
-            db.execute(
+            written = db.execute(
                 update(Job)
                 .where(Job.id == self.job_id, Job.state == JobState.RUNNING)
                 .values(progress=fraction, message=message[:500], lease_until=t + self.lease_s)
-            )
+            ).rowcount
+            if not written:
+                state = db.scalar(select(Job.state).where(Job.id == self.job_id))
+                self._cancelled = state in (JobState.CANCELLING, JobState.CANCELLED)
+        if self._cancelled and fraction < 1.0:
+            raise JobCancelled("cancelled by request")
 
 
 def _finish(
@@ -274,13 +380,19 @@ def _finish(
     error: str | None,
     kinds: KindTable | None = None,
 ) -> None:
-    """Record the job's end; a success queues its follow-ups in the same transaction."""
+    """Record the job's end; a success queues its follow-ups in the same transaction, unless
+    the job was asked to stop meanwhile (it is then `done`, and followed by nothing)."""
     with catalog.session() as db:
         values = {"state": state, "message": message[:2000], "error": error, "finished_at": now()}
         if state == JobState.DONE:
             values["progress"] = 1.0
         running = (Job.id == job_id) & (Job.state == JobState.RUNNING)
         ended = db.execute(update(Job).where(running).values(**values)).rowcount
+        if not ended:  # asked to stop: it stopped, failed, or finished before it could
+            if state == JobState.DONE:
+                values["message"] = f"{message} (finished before the cancel took effect)"[:2000]
+            cancelling = (Job.id == job_id) & (Job.state == JobState.CANCELLING)
+            db.execute(update(Job).where(cancelling).values(**values))
         job = db.get(Job, job_id)
         if ended and state == JobState.DONE and kinds is not None and job.session_id:
             queue_followers(db, kinds, job.session_id, job.max_attempts, finished=job.kind)
@@ -323,6 +435,8 @@ def claim_next(catalog: Catalog, lease_s: float) -> int | None:
 class EmbeddedExecutor:
     """Claims queued jobs from the catalog and runs them in a local process pool."""
 
+    _stopper_settles = True  # `_stop_worker` reaps the killed worker, then settles its job
+
     def __init__(
         self,
         catalog: Catalog,
@@ -331,12 +445,16 @@ class EmbeddedExecutor:
         workers: int = 2,
         lease_s: float = 60.0,
         poll_s: float = 1.0,
+        cancel_grace_s: float = 30.0,
     ) -> None:
         self.catalog, self.root = catalog, root
         self.workers, self.lease_s, self.poll_s = workers, lease_s, poll_s
+        self.cancel_grace_s = cancel_grace_s
         self.kinds = dict(kinds)
         self._pool: ProcessPoolExecutor | None = None
         self._inflight: dict[int, Future] = {}
+        self._killed: dict[int, str] = {}  # cancelled jobs whose worker was killed: why
+        self._collateral: set[int] = set()  # jobs whose pool went down with a killed one
         self._lock = threading.Lock()
         self._wake = threading.Event()
         self._stop = threading.Event()
@@ -374,6 +492,7 @@ class EmbeddedExecutor:
         while not self._stop.is_set():
             try:
                 self._reap()
+                self._enforce_cancels()
                 self._claim_all()
             except Exception:
                 log.exception("job dispatcher error")
@@ -416,7 +535,70 @@ class EmbeddedExecutor:
                 if db.execute(update(Job).where(still_lost).values(**values)).rowcount:
                     log.info("job %d lost its worker: %s", job.id, values["message"])
 
+    def _enforce_cancels(self) -> None:
+        """Stop the workers of cancelled jobs that did not stop by their deadline, and end
+        the cancel of a job whose executor is gone (its deadline is a lease past)."""
+        t = now()
+        with self._lock:
+            ours = {j for j, f in self._inflight.items() if not f.done()}
+        with self.catalog.session() as db:
+            cancelling = Job.state == JobState.CANCELLING
+            if ours:  # also those another server ended while our worker still runs them
+                cancelling |= Job.id.in_(ours) & (Job.state == JobState.CANCELLED)
+            rows = db.execute(
+                select(Job.id, Job.state, Job.lease_until, Job.worker).where(cancelling)
+            ).all()
+        for job_id, state, deadline, worker in rows:
+            deadline = deadline or 0.0
+            if job_id in ours:
+                if state == JobState.CANCELLED or deadline < t:
+                    self._stop_worker(job_id, worker)
+                elif worker is None:
+                    self._cancel_unstarted(job_id)
+            elif deadline + self.lease_s < t:
+                self._settle_cancelled(job_id, "cancelled (the server running it was lost)")
+
+    def _stop_worker(self, job_id: int, worker: str | None) -> None:
+        """Kill the pool process running a cancelled job. The pool breaks with it: the jobs
+        of its other processes are queued again without counting an attempt."""
+        host, _, pid = (worker or "").rpartition(":")
+        with self._lock:
+            procs = getattr(self._pool, "_processes", None) or {}
+            if job_id in self._killed or host != socket.gethostname() or not pid.isdigit():
+                return
+            proc = procs.get(int(pid))
+            if proc is None:
+                return
+            self._killed[job_id] = (
+                f"cancelled: its worker was killed, {self.cancel_grace_s:g} s after the "
+                "request without a progress report"
+            )
+            self._collateral |= set(self._inflight) - {job_id}
+            message = self._killed[job_id]
+        log.info("job %d: killing its worker %s (cancelled, no progress report)", job_id, pid)
+        proc.kill()
+        proc.join(10)  # reaped before the kind's clean-up looks for what it left
+        self._settle_cancelled(job_id, message)
+
+    def _cancel_unstarted(self, job_id: int) -> None:
+        """A cancelled job handed to a worker that has not started it (a pool starts at
+        once; a cluster executor may drop it)."""
+
+    def _settle_cancelled(self, job_id: int, message: str) -> None:
+        """A cancelling job whose worker is gone is cancelled; its kind cleans up."""
+        with self.catalog.session() as db:
+            guard = (Job.id == job_id) & (Job.state == JobState.CANCELLING)
+            values = {"state": JobState.CANCELLED, "finished_at": now(), "message": message}
+            changed = db.execute(update(Job).where(guard).values(**values)).rowcount
+            job = db.get(Job, job_id)
+            kind, params = job.kind, json.loads(job.params_json) if job.params_json else {}
+        if changed:
+            log.info("job %d cancelled: %s", job_id, message)
+            run_cancel_hook(self.kinds, self.root, job_id, kind, params)
+
     def _claim_all(self) -> None:
+        if self._pool_breaking():
+            return
         while self._busy() < self.workers and not self._stop.is_set():
             job_id = self._claim_one()
             if job_id is None:
@@ -427,6 +609,11 @@ class EmbeddedExecutor:
             except Exception:
                 log.exception("job %d could not be started", job_id)
                 self._release([job_id])  # the reaper queues it again at once
+
+    def _pool_breaking(self) -> bool:
+        """A worker was killed: the pool goes down with it; claim once it is replaced."""
+        with self._lock:
+            return bool(self._killed)
 
     def _busy(self) -> int:
         with self._lock:
@@ -459,13 +646,34 @@ class EmbeddedExecutor:
         broken = not future.cancelled() and isinstance(future.exception(), BrokenProcessPool)
         with self._lock:
             self._inflight.pop(job_id, None)
+            killed = self._killed.pop(job_id, None)  # the stopper settles it
+            collateral = job_id in self._collateral
+            self._collateral.discard(job_id)
             if broken and self._pool is not None and not self._pool_alive(self._pool):
                 self._pool = None  # the next submit starts a new one
         if future.cancelled() or future.exception() is not None:
             # The worker process died (or the pool was shut down): let the reaper decide.
             log.info("job %d: worker process ended abnormally", job_id)
-            self._release([job_id])
+            if collateral:
+                self._requeue(job_id)
+            else:
+                self._release([job_id])
+            if killed is None or not self._stopper_settles:
+                self._settle_cancelled(job_id, killed or "cancelled (its worker stopped)")
         self._wake.set()
+
+    def _requeue(self, job_id: int) -> None:
+        """Queue again a job stopped only because a cancelled one shared its pool."""
+        with self.catalog.session() as db:
+            db.execute(
+                update(Job)
+                .where(Job.id == job_id, Job.state == JobState.RUNNING)
+                .values(
+                    state=JobState.QUEUED,
+                    attempts=Job.attempts - 1,
+                    message="queued again: its worker pool stopped for a cancelled job",
+                )
+            )
 
     @staticmethod
     def _pool_alive(pool: ProcessPoolExecutor) -> bool:

@@ -8,6 +8,10 @@ lease and reports progress to the catalog as a pool worker does, so every node n
 catalog's URL reachable and the data root mounted at the same path (docs/deployment.md).
 Ray's own retries are off: a task whose worker died fails its future, the job's lease is
 released, and the reaper queues it again under `max_attempts`, as with the embedded one.
+
+A cancelled job stops as in the embedded executor (its next progress report raises in the
+task); a task not started yet is dropped with `ray.cancel`, and one that does not report by
+the deadline is killed with `ray.cancel(force=True)`, which ends only its own worker.
 """
 
 from __future__ import annotations
@@ -58,11 +62,13 @@ class RayExecutor(EmbeddedExecutor):
         workers: int | None = None,
         lease_s: float = 60.0,
         poll_s: float = 1.0,
+        cancel_grace_s: float = 30.0,
     ) -> None:
-        super().__init__(catalog, root, kinds, workers or 1, lease_s, poll_s)
+        super().__init__(catalog, root, kinds, workers or 1, lease_s, poll_s, cancel_grace_s)
         self.address = address
         self._fixed_workers = workers
         self._refs: dict[int, Any] = {}
+        self._dropped: set[int] = set()  # cancelled before their task started
         self._gpus = 0.0
         self._owns_ray = False
         self._remote = None
@@ -114,9 +120,39 @@ class RayExecutor(EmbeddedExecutor):
             self._refs[job_id] = ref
         future.add_done_callback(lambda f, j=job_id: self._task_done(j, f))
 
+    def _stop_worker(self, job_id: int, worker: str | None) -> None:
+        import ray
+
+        with self._lock:
+            ref = self._refs.get(job_id)
+            if ref is None or job_id in self._killed:
+                return
+            self._killed[job_id] = (
+                f"cancelled: its Ray task was killed, {self.cancel_grace_s:g} s after the "
+                "request without a progress report"
+            )
+        log.info("job %d: cancelling its ray task by force (no progress report)", job_id)
+        ray.cancel(ref, force=True)
+
+    def _cancel_unstarted(self, job_id: int) -> None:
+        import ray
+
+        with self._lock:
+            ref = self._refs.get(job_id)
+            if ref is None or job_id in self._dropped:
+                return
+            self._dropped.add(job_id)
+        ray.cancel(ref)  # a pending task is dropped; one that just started is interrupted
+
+    _stopper_settles = False  # the task's future fails once its worker is gone
+
+    def _pool_breaking(self) -> bool:
+        return False  # a killed task ends only its own worker
+
     def _task_done(self, job_id: int, future: Future) -> None:
         with self._lock:
             self._refs.pop(job_id, None)
+            self._dropped.discard(job_id)
         if not future.cancelled() and future.exception() is not None:  # the worker died
             log.info("job %d: ray task ended abnormally: %s", job_id, future.exception())
         self._done(job_id, future)

@@ -103,6 +103,12 @@ def _v1(conn: Connection) -> None:
 _V2 = ["ALTER TABLE files ADD COLUMN meta_json TEXT"]
 # v3: a job's parameters (an export's sessions and format, a training run's config), JSON.
 _V3 = ["ALTER TABLE jobs ADD COLUMN params_json TEXT"]
+# v4: the process running a job ("host:pid"), so a cancelled job's worker can be stopped;
+# the lease of a GoPro file's check, so a server start releases only abandoned checks.
+_V4 = [
+    "ALTER TABLE jobs ADD COLUMN worker VARCHAR(64)",
+    "ALTER TABLE files ADD COLUMN check_until FLOAT",
+]
 
 
 def _ddl(statements: list[str]) -> Callable[[Connection], None]:
@@ -117,6 +123,7 @@ MIGRATIONS: list[tuple[int, str, Callable[[Connection], None]]] = [
     (1, "tokens, sessions, files, uploads, jobs", _v1),
     (2, "GoPro metadata per file", _ddl(_V2)),
     (3, "job parameters", _ddl(_V3)),
+    (4, "job workers, check leases", _ddl(_V4)),
 ]
 LATEST = MIGRATIONS[-1][0]
 

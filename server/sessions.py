@@ -75,6 +75,7 @@ class JobView(BaseModel):
     created_at: float
     started_at: float | None
     finished_at: float | None
+    worker: str | None = None  # "host:pid" of the process that runs (or ran) it
 
 
 class SessionSummary(BaseModel):
@@ -141,6 +142,7 @@ def job_view(j: Job) -> JobView:
         created_at=j.created_at,
         started_at=j.started_at,
         finished_at=j.finished_at,
+        worker=j.worker,
     )
 
 

@@ -47,6 +47,7 @@ class ServerProcess:
     env: dict[str, str] = field(default_factory=dict)
     log_path: Path | None = None
     process: subprocess.Popen | None = None
+    module: str = "server.cli"  # synth.job_gates: the same with the test job kinds
 
     @property
     def url(self) -> str:
@@ -55,7 +56,7 @@ class ServerProcess:
     def start(self, timeout_s: float = 120.0) -> ServerProcess:
         env = {**os.environ, **self.env, "VITAMIN_DATA": str(self.data_root)}
         log = open(self.log_path, "ab") if self.log_path else subprocess.DEVNULL
-        cmd = [sys.executable, "-m", "server.cli", "serve", "--port", str(self.port)]
+        cmd = [sys.executable, "-m", self.module, "serve", "--port", str(self.port)]
         self.process = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT)
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
@@ -92,9 +93,10 @@ def start_server(
     port: int | None = None,
     env: dict[str, str] | None = None,
     log_path: Path | None = None,
+    module: str = "server.cli",
 ) -> ServerProcess:
     """Start `vitamin-server serve` on 127.0.0.1 and wait until it answers."""
-    proc = ServerProcess(Path(data_root), port or free_port(), env or {}, log_path)
+    proc = ServerProcess(Path(data_root), port or free_port(), env or {}, log_path, module=module)
     return proc.start()
 
 
@@ -196,15 +198,18 @@ class LiveServer:
         raise AssertionError(f"timed out waiting for {what}")
 
 
-def live_server(tmp: Path, env: dict[str, str] | None = None) -> LiveServer:
-    """A server on a fresh data root under `tmp`, with a user and two device tokens."""
+def live_server(
+    tmp: Path, env: dict[str, str] | None = None, module: str = "server.cli"
+) -> LiveServer:
+    """A server on a fresh data root under `tmp`, with a user and two device tokens
+    (`module="synth.job_gates"`: with the job kinds of the cancellation tests)."""
     root = tmp / "server-data"
     tokens = (
         mint_token(root, "user", "alice"),
         mint_token(root, "device", "pi-test"),
         mint_token(root, "device", "pi-other"),
     )
-    proc = start_server(root, env=env, log_path=tmp / "server.log")
+    proc = start_server(root, env=env, log_path=tmp / "server.log", module=module)
     return LiveServer(proc, *tokens)
 
 

@@ -167,9 +167,24 @@ def cancel_run(
     ctx: ServerContext = Depends(get_context),
 ) -> RunView:
     """Ask a run to stop; it keeps its last checkpoint."""
-    from server.trainers import runs
-
     require_user(principal)
     folder = _folder(ctx, run_id)
-    runs.request_cancel(folder)
+    stop_run(ctx, folder)
     return run_view(folder)
+
+
+def stop_run(ctx: ServerContext, folder) -> None:
+    """A run with a live `train` job is stopped by cancelling the job (which raises the
+    run's cancel flag in the worker, server.trainers.runs.run_job); one without (run in the
+    foreground by `vitamin-server train`) by the flag itself."""
+    from server.jobs import JobFinished, UnknownJob
+    from server.trainers import runs
+
+    job_id = runs.load_info(folder).job_id
+    if job_id is not None:
+        try:
+            ctx.queue.cancel(ctx.catalog, ctx.root, job_id)
+            return
+        except (JobFinished, UnknownJob):
+            pass
+    runs.request_cancel(folder)

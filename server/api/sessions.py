@@ -10,7 +10,8 @@ from sqlalchemy import select
 
 from server.catalog import Job
 from server.context import ServerContext, get_context
-from server.errors import NotFound, TooLarge
+from server.errors import Conflict, NotFound, TooLarge
+from server.jobs import JobFinished, UnknownJob
 from server.security import Principal, authenticate, require_user
 from server.sessions import (
     FileView,
@@ -123,6 +124,25 @@ def job(
         else:
             require_user(principal)
         return job_view(row)
+
+
+@router.post("/jobs/{job_id}/cancel", response_model=JobView, status_code=202)
+def cancel_job(
+    job_id: int = Path(..., ge=1, le=INT64_MAX),
+    principal: Principal = Depends(authenticate),
+    ctx: ServerContext = Depends(get_context),
+) -> JobView:
+    """Cancel a job (user tokens only): a queued one at once (`cancelled`), a running one
+    within the grace period (`cancelling`, then `cancelled`); 409 for one that has ended."""
+    require_user(principal)
+    try:
+        ctx.queue.cancel(ctx.catalog, ctx.root, job_id)
+    except UnknownJob as exc:
+        raise NotFound(str(exc)) from exc
+    except JobFinished as exc:
+        raise Conflict(str(exc)) from exc
+    with ctx.catalog.session() as s:
+        return job_view(s.get(Job, job_id))
 
 
 @router.get("/jobs", response_model=list[JobView])

@@ -11,7 +11,7 @@ from __future__ import annotations
 from server.exports import datasets
 from server.exports.errors import ExportError
 from server.exports.registry import get_format
-from server.exports.run import export_sessions
+from server.exports.run import PARTIAL, export_sessions, remove_stale_partials
 from server.exports.spec import ExportOptions
 from server.jobs import JobContext, JobError
 
@@ -64,6 +64,14 @@ def run_dataset_job(ctx: JobContext) -> str:
             s = result.provenance.stats
             lines.append(f"{name}: {s.episodes} episodes, {s.frames} frames")
     return "\n".join(lines)
+
+
+def remove_dead_partials(root, params: dict) -> None:
+    """The `export` and `dataset` kinds' `on_cancel`: the partial folders of exports whose
+    process no longer runs (a killed worker's), anywhere under the exports folder."""
+    for partial in root.exports.rglob(f".*{PARTIAL}*"):
+        name = partial.name[1:].rsplit(PARTIAL, 1)[0]
+        remove_stale_partials(partial.parent / name)
 
 
 def _share(ctx: JobContext, i: int, n: int, name: str):

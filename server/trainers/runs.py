@@ -206,16 +206,41 @@ def execute(
 
 
 def run_job(ctx) -> str:
-    """The `train` job: params {"run_id": ...}, a run folder made by `create_run`."""
-    from server.jobs import JobError
+    """The `train` job: params {"run_id": ...}, a run folder made by `create_run`.
+
+    The job's cancel reaches the trainer as the run's cancel flag (`request_cancel`), so it
+    stops at its next check and keeps its last checkpoint; the job then ends `cancelled`."""
+    from server.jobs import JobCancelled, JobError
 
     folder = run_dir(ctx.root.runs, str(ctx.params.get("run_id", "")))
     if not (folder / RUN_JSON).is_file():
         raise JobError(f"no run folder {folder}")
-    info = execute(folder, progress=ctx.progress, job_id=ctx.job_id)
+
+    def progress(fraction: float, message: str) -> None:
+        try:
+            ctx.progress(fraction, message)
+        except JobCancelled:
+            request_cancel(folder)
+
+    info = execute(folder, progress=progress, job_id=ctx.job_id)
     if info.state == "failed":
         raise JobError(info.message)
+    if info.state == "cancelled":
+        raise JobCancelled(f"run {info.id} cancelled: {info.message}")
     return f"run {info.id} {info.state}: {info.message}"
+
+
+def after_cancel(root, params: dict) -> None:
+    """The `train` kind's `on_cancel`: a run whose job was cancelled before it ran, or whose
+    worker was killed, is recorded as cancelled."""
+    folder = run_dir(root.runs, str(params.get("run_id", "")))
+    if not (folder / RUN_JSON).is_file():
+        return
+    info = load_info(folder)
+    if info.state in ("queued", "running"):
+        info.state, info.message = "cancelled", "its job was cancelled"
+        info.finished_at = time.time()
+        save_info(folder, info)
 
 
 def start_run_job(catalog, runs_root: Path, trainer_name: str, dataset: Path, values: dict):

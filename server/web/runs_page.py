@@ -8,7 +8,7 @@ import json
 from fastapi import APIRouter, Depends, Form, Request
 from fastapi.responses import RedirectResponse, Response
 
-from server.api.runs import RunRequest, _folder, run_view, start_run
+from server.api.runs import RunRequest, _folder, run_view, start_run, stop_run
 from server.context import ServerContext, get_context
 from server.errors import ServiceError
 from server.web.pages import _render, _sign_in_redirect, _user
@@ -104,12 +104,10 @@ def run_page(run_id: str, request: Request, ctx: ServerContext = Depends(get_con
 
 @router.post("/runs/{run_id}/cancel")
 def cancel_form(run_id: str, request: Request, ctx: ServerContext = Depends(get_context)):
-    from server.trainers import runs
-
     if _user(request, ctx) is None:
         return _sign_in_redirect()
     try:
-        runs.request_cancel(_folder(ctx, run_id))
+        stop_run(ctx, _folder(ctx, run_id))
     except ServiceError as exc:
         return _render("error.html", exc.status, user=_user(request, ctx), message=exc.message)
     return RedirectResponse(f"/runs/{run_id}", status_code=303)

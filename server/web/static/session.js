@@ -70,6 +70,20 @@
       msg.className = "message";
       msg.textContent = j.error || j.message;
       tr.appendChild(msg);
+      const action = document.createElement("td");
+      if (j.state === "queued" || j.state === "running") {
+        const cancel = document.createElement("form");
+        cancel.method = "post";
+        cancel.action = "/jobs/" + j.id + "/cancel";
+        cancel.className = "inline cancel-job";
+        const back = document.createElement("input");
+        back.type = "hidden"; back.name = "back"; back.value = "/sessions/" + sessionId;
+        const button = document.createElement("button");
+        button.type = "submit"; button.textContent = "Cancel";
+        cancel.append(back, button);
+        action.appendChild(cancel);
+      }
+      tr.appendChild(action);
       return tr;
     }));
   }
