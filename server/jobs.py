@@ -435,8 +435,6 @@ def claim_next(catalog: Catalog, lease_s: float) -> int | None:
 class EmbeddedExecutor:
     """Claims queued jobs from the catalog and runs them in a local process pool."""
 
-    _stopper_settles = True  # `_stop_worker` reaps the killed worker, then settles its job
-
     def __init__(
         self,
         catalog: Catalog,
@@ -453,8 +451,6 @@ class EmbeddedExecutor:
         self.kinds = dict(kinds)
         self._pool: ProcessPoolExecutor | None = None
         self._inflight: dict[int, Future] = {}
-        self._killed: dict[int, str] = {}  # cancelled jobs whose worker was killed: why
-        self._collateral: set[int] = set()  # jobs whose pool went down with a killed one
         self._lock = threading.Lock()
         self._wake = threading.Event()
         self._stop = threading.Event()
@@ -559,26 +555,36 @@ class EmbeddedExecutor:
                 self._settle_cancelled(job_id, "cancelled (the server running it was lost)")
 
     def _stop_worker(self, job_id: int, worker: str | None) -> None:
-        """Kill the pool process running a cancelled job. The pool breaks with it: the jobs
-        of its other processes are queued again without counting an attempt."""
+        """Kill the pool process running a cancelled job, and with it the pool (a process
+        pool does not survive the loss of one of its processes): the jobs of its other
+        processes are queued again without counting an attempt. Done here, not left to the
+        pool's own breakage handling, so the order is known: every process of the pool is
+        gone before its jobs are settled and queued again."""
         host, _, pid = (worker or "").rpartition(":")
         with self._lock:
-            procs = getattr(self._pool, "_processes", None) or {}
-            if job_id in self._killed or host != socket.gethostname() or not pid.isdigit():
+            pool = self._pool
+            procs = dict(getattr(pool, "_processes", None) or {})
+            if host != socket.gethostname() or not pid.isdigit() or int(pid) not in procs:
                 return
-            proc = procs.get(int(pid))
-            if proc is None:
-                return
-            self._killed[job_id] = (
-                f"cancelled: its worker was killed, {self.cancel_grace_s:g} s after the "
-                "request without a progress report"
-            )
-            self._collateral |= set(self._inflight) - {job_id}
-            message = self._killed[job_id]
+            self._pool = None  # the next submit starts a new one
+            others = [j for j in self._inflight if j != job_id]
+            for j in [job_id, *others]:
+                self._inflight.pop(j, None)  # their futures' ends are handled here
         log.info("job %d: killing its worker %s (cancelled, no progress report)", job_id, pid)
-        proc.kill()
-        proc.join(10)  # reaped before the kind's clean-up looks for what it left
-        self._settle_cancelled(job_id, message)
+        procs.pop(int(pid)).kill()
+        for proc in procs.values():
+            proc.terminate()
+        pool.shutdown(wait=False, cancel_futures=True)
+        for proc in [*procs.values()]:
+            proc.join(10)
+        self._settle_cancelled(
+            job_id,
+            f"cancelled: its worker was killed, {self.cancel_grace_s:g} s after the request "
+            "without a progress report",
+        )
+        for j in others:
+            self._requeue(j)
+        self._wake.set()
 
     def _cancel_unstarted(self, job_id: int) -> None:
         """A cancelled job handed to a worker that has not started it (a pool starts at
@@ -597,8 +603,6 @@ class EmbeddedExecutor:
             run_cancel_hook(self.kinds, self.root, job_id, kind, params)
 
     def _claim_all(self) -> None:
-        if self._pool_breaking():
-            return
         while self._busy() < self.workers and not self._stop.is_set():
             job_id = self._claim_one()
             if job_id is None:
@@ -609,11 +613,6 @@ class EmbeddedExecutor:
             except Exception:
                 log.exception("job %d could not be started", job_id)
                 self._release([job_id])  # the reaper queues it again at once
-
-    def _pool_breaking(self) -> bool:
-        """A worker was killed: the pool goes down with it; claim once it is replaced."""
-        with self._lock:
-            return bool(self._killed)
 
     def _busy(self) -> int:
         with self._lock:
@@ -645,22 +644,20 @@ class EmbeddedExecutor:
         """Runs on the pool's callback thread."""
         broken = not future.cancelled() and isinstance(future.exception(), BrokenProcessPool)
         with self._lock:
-            self._inflight.pop(job_id, None)
-            killed = self._killed.pop(job_id, None)  # the stopper settles it
-            collateral = job_id in self._collateral
-            self._collateral.discard(job_id)
+            if self._inflight.get(job_id) is not future:
+                return  # handled by `_stop_worker`
+            self._inflight.pop(job_id)
             if broken and self._pool is not None and not self._pool_alive(self._pool):
                 self._pool = None  # the next submit starts a new one
         if future.cancelled() or future.exception() is not None:
             # The worker process died (or the pool was shut down): let the reaper decide.
             log.info("job %d: worker process ended abnormally", job_id)
-            if collateral:
-                self._requeue(job_id)
-            else:
-                self._release([job_id])
-            if killed is None or not self._stopper_settles:
-                self._settle_cancelled(job_id, killed or "cancelled (its worker stopped)")
+            self._release([job_id])
+            self._settle_cancelled(job_id, self._ended_message(job_id))
         self._wake.set()
+
+    def _ended_message(self, job_id: int) -> str:
+        return "cancelled (its worker stopped)"
 
     def _requeue(self, job_id: int) -> None:
         """Queue again a job stopped only because a cancelled one shared its pool."""

@@ -69,6 +69,7 @@ class RayExecutor(EmbeddedExecutor):
         self._fixed_workers = workers
         self._refs: dict[int, Any] = {}
         self._dropped: set[int] = set()  # cancelled before their task started
+        self._killed: dict[int, str] = {}  # cancelled jobs whose task was killed: why
         self._gpus = 0.0
         self._owns_ray = False
         self._remote = None
@@ -144,10 +145,10 @@ class RayExecutor(EmbeddedExecutor):
             self._dropped.add(job_id)
         ray.cancel(ref)  # a pending task is dropped; one that just started is interrupted
 
-    _stopper_settles = False  # the task's future fails once its worker is gone
-
-    def _pool_breaking(self) -> bool:
-        return False  # a killed task ends only its own worker
+    def _ended_message(self, job_id: int) -> str:
+        with self._lock:
+            killed = self._killed.pop(job_id, None)
+        return killed or super()._ended_message(job_id)
 
     def _task_done(self, job_id: int, future: Future) -> None:
         with self._lock:
@@ -156,6 +157,8 @@ class RayExecutor(EmbeddedExecutor):
         if not future.cancelled() and future.exception() is not None:  # the worker died
             log.info("job %d: ray task ended abnormally: %s", job_id, future.exception())
         self._done(job_id, future)
+        with self._lock:
+            self._killed.pop(job_id, None)
 
 
 __all__ = ["RayExecutor"]

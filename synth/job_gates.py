@@ -9,6 +9,8 @@ in `<data root>/gates/<job id>.started`, so a test waits for a state, never for 
 - `gated_export`: the real export job; at its first progress report it is mid-way (its
   partial folder exists), marks `<id>.midway` and waits until the job is cancelled.
 - `stuck_export`: the same, but it stops reporting at that point (only a kill stops it).
+- `finish_anyway`: waits until it is cancelled, then returns without reporting (it ends
+  `done`: the cancel came too late).
 - `steps`: a job that just runs.
 """
 
@@ -30,6 +32,7 @@ GATES = {
     "stuck": "synth.job_gates:stuck",
     "gated_export": JobKind("synth.job_gates:gated_export", on_cancel=_PARTIALS),
     "stuck_export": JobKind("synth.job_gates:stuck_export", on_cancel=_PARTIALS),
+    "finish_anyway": "synth.job_gates:finish_anyway",
     "steps": "synth.job_gates:steps",
 }
 
@@ -91,6 +94,14 @@ def gated_export(ctx: JobContext) -> str:
 
 def stuck_export(ctx: JobContext) -> str:
     return _export_held(ctx, keep_reporting=False)
+
+
+def finish_anyway(ctx: JobContext) -> str:
+    gate(ctx, "started")
+    deadline = time.monotonic() + LIMIT_S
+    while _running(ctx) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    return "finished anyway"
 
 
 def steps(ctx: JobContext) -> str:

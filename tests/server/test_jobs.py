@@ -1,5 +1,6 @@
 """The embedded executor: jobs run in a process pool, report progress, and a job whose
-worker died is retried under its lease, up to its attempts."""
+worker died is retried under its lease, up to its attempts; a cancelled job stops, and
+queues nothing after it."""
 
 from __future__ import annotations
 
@@ -10,8 +11,17 @@ import pytest
 from sqlalchemy import select
 
 from server.catalog import Catalog, FileKind, FileRow, FileState, Job, SessionRow, SessionState
-from server.jobs import EmbeddedExecutor, JobKind, enqueue, queue_followers
+from server.jobs import (
+    EmbeddedExecutor,
+    JobFinished,
+    JobKind,
+    UnknownJob,
+    cancel_job,
+    enqueue,
+    queue_followers,
+)
 from server.storage import DataRoot
+from synth.job_gates import GATES as GATE_KINDS
 
 HELPERS = Path(__file__).resolve().parent
 KINDS = {
@@ -45,7 +55,7 @@ def _wait_final(catalog: Catalog, job_id: int, timeout_s: float = 180.0) -> Job:
     while time.monotonic() < deadline:
         with catalog.session() as s:
             job = s.get(Job, job_id)
-            if job.state in ("done", "failed"):
+            if job.state in ("done", "failed", "cancelled"):
                 return job
         time.sleep(0.2)
     raise AssertionError(f"job {job_id} did not finish")
@@ -167,3 +177,78 @@ def test_the_kind_table_has_no_import_cycle():
 
     code = "import server.jobs, sys; assert 'server.job_kinds' not in sys.modules"
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+GATES = {k: GATE_KINDS[k] for k in ("hold", "stuck", "finish_anyway")}
+GATES["then"] = JobKind("jobhelpers:steps", follows="finish_anyway")
+GATES["then_hold"] = JobKind("jobhelpers:steps", follows="hold")
+
+
+@pytest.fixture()
+def gated(tmp_path, monkeypatch):
+    monkeypatch.syspath_prepend(str(HELPERS))
+    root = DataRoot(tmp_path).init()
+    catalog = Catalog(f"sqlite:///{tmp_path / 'catalog.sqlite'}")
+    catalog.migrate()
+    with catalog.session() as db:
+        db.add(SessionRow(id="s-1", device_id="pi", started_at="2026-12-15T10:00:00Z"))
+        db.flush()
+        db.get(SessionRow, "s-1").status = SessionState.VERIFIED
+    executor = EmbeddedExecutor(catalog, root, GATES, workers=2, lease_s=3.0, poll_s=0.2,
+                                cancel_grace_s=1.0)  # fmt: skip
+    executor.start()
+    yield catalog, root, executor
+    executor.stop()
+    catalog.dispose()
+
+
+def _until(predicate, what: str, timeout_s: float = 120.0):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if value := predicate():
+            return value
+        time.sleep(0.1)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def _job(catalog: Catalog, job_id: int) -> Job:
+    with catalog.session() as s:
+        job = s.get(Job, job_id)
+        s.expunge(job)
+        return job
+
+
+def test_killing_a_cancelled_job_does_not_cost_its_neighbour_an_attempt(gated):
+    catalog, root, executor = gated
+    held, stuck = _queue(catalog, "hold"), _queue(catalog, "stuck")
+    first = _until(lambda: _job(catalog, held).worker, "the held job to start")
+    _until(lambda: _job(catalog, stuck).worker, "the stuck job to start")
+    assert cancel_job(catalog, root, GATES, stuck, grace_s=1.0) == "cancelling"
+    job = _until(lambda: (j := _job(catalog, stuck)).state == "cancelled" and j, "the kill")
+    assert "its worker was killed" in job.message
+    # the pool went down with the killed worker: the other job runs again, same attempt
+    again = _until(lambda: (j := _job(catalog, held)).worker not in (None, first) and j,
+                   "the held job to start again")  # fmt: skip
+    assert again.state == "running" and again.attempts == 1
+    cancel_job(catalog, root, GATES, held, grace_s=30.0)
+    assert _wait_final(catalog, held).state == "cancelled"
+
+
+def test_a_cancelled_job_queues_no_follow_ups(gated):
+    catalog, root, executor = gated
+    with catalog.session() as db:
+        hold = enqueue(db, "hold", "s-1").id
+        late = enqueue(db, "finish_anyway", "s-1").id
+    executor.wake()
+    for job_id in (hold, late):
+        _until(lambda j=job_id: _job(catalog, j).worker, f"job {job_id} to start")
+        cancel_job(catalog, root, GATES, job_id, grace_s=30.0)
+    assert _wait_final(catalog, hold).state == "cancelled"
+    done = _wait_final(catalog, late)  # it finished before it could be stopped
+    assert (done.state, done.message) == ("done", "finished anyway (finished before the "
+                                          "cancel took effect)")  # fmt: skip
+    assert set(_jobs_of(catalog, "s-1")) == {"hold", "finish_anyway"}  # no follow-ups
+    with pytest.raises(JobFinished, match="already ended: done"):
+        cancel_job(catalog, root, GATES, late, grace_s=30.0)
+    with pytest.raises(UnknownJob):
+        cancel_job(catalog, root, GATES, 999, grace_s=30.0)
