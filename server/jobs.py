@@ -571,12 +571,14 @@ class EmbeddedExecutor:
             for j in [job_id, *others]:
                 self._inflight.pop(j, None)  # their futures' ends are handled here
         log.info("job %d: killing its worker %s (cancelled, no progress report)", job_id, pid)
-        procs.pop(int(pid)).kill()
-        for proc in procs.values():
-            proc.terminate()
+        for proc_pid, proc in procs.items():
+            if proc_pid == int(pid):
+                proc.kill()
+            else:
+                proc.terminate()
         pool.shutdown(wait=False, cancel_futures=True)
-        for proc in [*procs.values()]:
-            proc.join(10)
+        for proc in procs.values():
+            proc.join(10)  # reaped: the kind's clean-up sees them gone
         self._settle_cancelled(
             job_id,
             f"cancelled: its worker was killed, {self.cancel_grace_s:g} s after the request "
@@ -591,16 +593,19 @@ class EmbeddedExecutor:
         once; a cluster executor may drop it)."""
 
     def _settle_cancelled(self, job_id: int, message: str) -> None:
-        """A cancelling job whose worker is gone is cancelled; its kind cleans up."""
+        """A cancelling job whose worker is gone is cancelled, once its kind has cleaned up
+        (so a job seen `cancelled` has left nothing behind)."""
+        with self.catalog.session() as db:
+            job = db.get(Job, job_id)
+            if job is None or job.state != JobState.CANCELLING:
+                return
+            kind, params = job.kind, json.loads(job.params_json) if job.params_json else {}
+        run_cancel_hook(self.kinds, self.root, job_id, kind, params)
         with self.catalog.session() as db:
             guard = (Job.id == job_id) & (Job.state == JobState.CANCELLING)
             values = {"state": JobState.CANCELLED, "finished_at": now(), "message": message}
-            changed = db.execute(update(Job).where(guard).values(**values)).rowcount
-            job = db.get(Job, job_id)
-            kind, params = job.kind, json.loads(job.params_json) if job.params_json else {}
-        if changed:
-            log.info("job %d cancelled: %s", job_id, message)
-            run_cancel_hook(self.kinds, self.root, job_id, kind, params)
+            if db.execute(update(Job).where(guard).values(**values)).rowcount:
+                log.info("job %d cancelled: %s", job_id, message)
 
     def _claim_all(self) -> None:
         while self._busy() < self.workers and not self._stop.is_set():

@@ -35,10 +35,11 @@ def exports_page(request: Request, ctx: ServerContext = Depends(get_context)) ->
 
 
 def _export_jobs(ctx: ServerContext):
-    """The latest export and dataset jobs, newest first."""
+    """The latest jobs not of one session (exports, named datasets, training runs), newest
+    first; a session's jobs are on its page."""
     with ctx.catalog.session() as db:
         rows = db.scalars(
-            select(Job).where(Job.kind.in_(("export", "dataset"))).order_by(Job.id.desc()).limit(20)
+            select(Job).where(Job.session_id.is_(None)).order_by(Job.id.desc()).limit(20)
         )
         return [(job_view(j), _target(j)) for j in rows]
 

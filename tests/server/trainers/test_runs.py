@@ -46,7 +46,7 @@ def test_a_cancelled_run_keeps_its_last_checkpoint(tmp_path, umi_export):
                                             / "last.safetensors"))  # fmt: skip
             assert meta["step"] >= 10
             job = c.get(f"/api/v1/jobs/{run['job_id']}").json()
-            assert job["state"] == "done" and "cancelled" in job["message"]
+            assert job["state"] == "cancelled" and "cancelled" in job["message"], job
             c.cookies.set("vitamin_token", srv.user_token)
             page = c.get(f"/runs/{run['id']}")
             assert page.status_code == 200
