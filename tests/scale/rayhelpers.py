@@ -24,3 +24,21 @@ def crash_once(ctx) -> str:
 
 def fails(ctx) -> str:
     raise ValueError("bad input")
+
+
+def hold(ctx) -> str:
+    """Reports progress until it is cancelled (the cooperative stop)."""
+    import time
+
+    for _ in range(6000):
+        ctx.progress(0.5, "holding")
+        time.sleep(0.05)
+    return "held to the end"
+
+
+def stuck(ctx) -> str:
+    """Never reports: only `ray.cancel` stops it."""
+    import time
+
+    time.sleep(300)
+    return "never stopped"

@@ -13,7 +13,7 @@ import pytest
 from server.catalog import Catalog, Job
 from server.config import ServerSettings
 from server.importer import import_session
-from server.jobs import JobKind, enqueue
+from server.jobs import JobKind, cancel_job, enqueue
 from server.storage import DataRoot
 from synth.gopro_session import SessionSpec, generate_session
 from synth.live import mint_token, start_server
@@ -22,6 +22,8 @@ KINDS = {
     "where": "rayhelpers:where",
     "fails": "rayhelpers:fails",
     "crash_once": "rayhelpers:crash_once",
+    "hold": "rayhelpers:hold",
+    "stuck": "rayhelpers:stuck",
     "train_like": JobKind("rayhelpers:where", cpus=2, gpus=1, memory_mb=256),
 }
 
@@ -32,7 +34,8 @@ def ray_executor(ray_cluster, tmp_path):
 
     catalog = Catalog(f"sqlite:///{tmp_path / 'catalog.sqlite'}")
     catalog.migrate()
-    executor = RayExecutor(catalog, DataRoot(tmp_path).init(), KINDS, lease_s=5.0, poll_s=0.2)
+    root = DataRoot(tmp_path).init()
+    executor = RayExecutor(catalog, root, KINDS, lease_s=5.0, poll_s=0.2, cancel_grace_s=1.0)
     executor.start()
     yield catalog, executor
     executor.stop()
@@ -44,7 +47,7 @@ def _wait_final(catalog: Catalog, job_id: int, timeout_s: float = 120.0) -> Job:
     while time.monotonic() < deadline:
         with catalog.session() as s:
             job = s.get(Job, job_id)
-            if job.state in ("done", "failed"):
+            if job.state in ("done", "failed", "cancelled"):
                 return job
         time.sleep(0.2)
     raise AssertionError(f"job {job_id} did not finish")
@@ -74,6 +77,35 @@ def test_jobs_run_as_ray_tasks_fail_and_retry(ray_executor):
     assert (fails.state, fails.attempts, fails.error) == ("failed", 1, "ValueError: bad input")
     crash = _wait_final(catalog, _queue(catalog, "crash_once"))  # the Ray worker dies once
     assert (crash.state, crash.message, crash.attempts) == ("done", "survived", 2)
+
+
+def test_a_cancelled_job_stops_its_ray_task(ray_executor):
+    """A job that reports stops at its next report; one that does not is ended by
+    `ray.cancel(force=True)` after the grace period, which ends its worker process."""
+    catalog, executor = ray_executor
+
+    def worker(job_id: int) -> str | None:
+        with catalog.session() as s:
+            return s.get(Job, job_id).worker
+
+    held, stuck = _queue(catalog, "hold"), _queue(catalog, "stuck")
+    for job_id in (held, stuck):
+        _until(lambda j=job_id: worker(j), 120)
+        cancel_job(catalog, executor.root, KINDS, job_id, grace_s=1.0)
+    job = _wait_final(catalog, held)
+    assert (job.state, job.message) == ("cancelled", "cancelled by request")
+    job = _wait_final(catalog, stuck)
+    assert job.state == "cancelled" and "its Ray task was killed" in job.message, job.message
+    pid = int(worker(stuck).rpartition(":")[2])
+
+    def gone() -> bool:
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return True
+        return False
+
+    _until(gone, 60)
 
 
 def test_declared_resources_become_task_options(ray_executor):
