@@ -112,6 +112,7 @@ class FileRow(Base):
     accepted_at: Mapped[float | None] = mapped_column(Float, nullable=True)
     meta_json: Mapped[str | None] = mapped_column(Text, nullable=True)  # GoPro metadata
     check_until: Mapped[float | None] = mapped_column(Float, nullable=True)  # CHECKING's lease
+    checked_by: Mapped[str | None] = mapped_column(String(64), nullable=True)  # "host:pid"
 
 
 class Upload(Base):

@@ -104,10 +104,11 @@ _V2 = ["ALTER TABLE files ADD COLUMN meta_json TEXT"]
 # v3: a job's parameters (an export's sessions and format, a training run's config), JSON.
 _V3 = ["ALTER TABLE jobs ADD COLUMN params_json TEXT"]
 # v4: the process running a job ("host:pid"), so a cancelled job's worker can be stopped;
-# the lease of a GoPro file's check, so a server start releases only abandoned checks.
+# who checks a GoPro file and until when, so a server start releases only abandoned checks.
 _V4 = [
     "ALTER TABLE jobs ADD COLUMN worker VARCHAR(64)",
     "ALTER TABLE files ADD COLUMN check_until FLOAT",
+    "ALTER TABLE files ADD COLUMN checked_by VARCHAR(64)",
 ]
 
 

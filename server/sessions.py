@@ -15,7 +15,9 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import re
+import socket
 import threading
 from collections import defaultdict
 from datetime import datetime
@@ -41,7 +43,7 @@ from server.catalog import (
     now,
 )
 from server.errors import ChecksumMismatch, Conflict, Forbidden, NotFound, Unprocessable
-from server.jobs import JobQueue, queue_followers
+from server.jobs import JobQueue, queue_followers, worker_id
 from server.security import Principal
 from server.storage import DataRoot, move_into_place
 from shared.manifest import SessionManifest, is_segment_name, write_manifest
@@ -439,6 +441,11 @@ def _claim_gopro_name(
     try:
         with catalog.session() as db:
             existing = _file_row(db, session_id, FileKind.GOPRO, name)
+            checking = existing is not None and existing.state == FileState.CHECKING
+            if checking and _abandoned(existing, now()):  # its server died mid-check
+                db.delete(existing)
+                db.flush()
+                existing = None
             if existing is None:
                 db.add(
                     FileRow(
@@ -448,6 +455,8 @@ def _claim_gopro_name(
                         bytes=part.stat().st_size,
                         expected_sha256=sha256,
                         state=FileState.CHECKING,
+                        check_until=now() + CHECK_LEASE_S,
+                        checked_by=worker_id(),
                     )
                 )
                 return None
@@ -473,10 +482,42 @@ def _release_gopro_name(catalog: Catalog, session_id: str, name: str) -> None:
         )
 
 
+CHECK_LEASE_S = 600.0  # a GoPro file's check (metadata read, rename) ends well within this
+
+
+def _abandoned(f: FileRow, t: float) -> bool:
+    """A `checking` claim nobody finishes: its lease ran out (or it has none: made before
+    leases), or the process that made it, on this host, is gone."""
+    if f.check_until is None or f.check_until < t:
+        return True
+    host, _, pid = (f.checked_by or "").rpartition(":")
+    return host == socket.gethostname() and pid.isdigit() and not _pid_alive(int(pid))
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
 def release_unfinished_checks(catalog: Catalog) -> int:
-    """At start-up: names claimed by a check that a stopped server never finished."""
+    """At start-up: names claimed by a check that a stopped server never finished. Checks
+    that another server sharing the catalog is running are kept (their lease holds and
+    their process lives)."""
+    t = now()
+    released = 0
     with catalog.session() as db:
-        return db.execute(delete(FileRow).where(FileRow.state == FileState.CHECKING)).rowcount
+        for f in db.scalars(select(FileRow).where(FileRow.state == FileState.CHECKING)).all():
+            if _abandoned(f, t):
+                guard = (FileRow.id == f.id) & (FileRow.state == FileState.CHECKING)
+                released += db.execute(delete(FileRow).where(guard)).rowcount
+    if released:
+        log.info("released %d GoPro checks that a stopped server left unfinished", released)
+    return released
 
 
 def after_ingest(catalog: Catalog, session_id: str, index) -> None:

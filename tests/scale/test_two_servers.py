@@ -1,8 +1,11 @@
-"""Two `vitamin-server serve` processes on one PostgreSQL catalog and one data root: an
-upload begun on one resumes on the other, and every job runs exactly once."""
+"""Two `vitamin-server serve` processes on one catalog and one data root: an upload begun
+on one resumes on the other, every job runs exactly once (PostgreSQL), and a server's start
+leaves alone the GoPro checks the other is running."""
 
 from __future__ import annotations
 
+import socket
+import subprocess
 import time
 
 import httpx
@@ -10,7 +13,8 @@ import pytest
 from sqlalchemy import func, select
 
 from device.uploader import upload_pending
-from server.catalog import Catalog, Job
+from server.catalog import Catalog, FileKind, FileRow, FileState, Job, SessionRow
+from server.config import ServerSettings
 from shared.manifest import read_manifest
 from shared.mcapio import file_sha256
 from synth.live import ServerProcess, make_session, mint_token, start_server
@@ -126,3 +130,39 @@ def test_each_job_runs_once_with_two_servers(two_servers, tmp_path):
               if line.endswith(" claimed")]  # fmt: skip
     assert sorted(claims) == sorted(j.id for j in jobs)
     catalog.dispose()
+
+
+def test_a_starting_server_keeps_the_checks_another_is_running(tmp_path):
+    """A server's start releases the GoPro checks their servers left unfinished (dead
+    process, lease run out, no lease) and keeps the one a running server holds. Two
+    processes on one SQLite catalog: the rule is the same on PostgreSQL."""
+    root = tmp_path / "root"
+    mint_token(root, "user", "alice")
+    a = start_server(root, log_path=tmp_path / "server-a.log")
+    b = None
+    try:
+        catalog = Catalog(ServerSettings(data=root).resolved_database_url())
+        dead = subprocess.Popen(["true"])
+        dead.wait()
+        host, t = socket.gethostname(), time.time()
+        claims = {"live.MP4": (f"{host}:{a.process.pid}", t + 600),
+                  "dead.MP4": (f"{host}:{dead.pid}", t + 600),
+                  "expired.MP4": (f"{host}:{a.process.pid}", t - 1),
+                  "old.MP4": (None, None)}  # fmt: skip
+        with catalog.session() as db:
+            db.add(SessionRow(id="pi-test-1", device_id="pi-test", started_at="2026-12-18"))
+            db.flush()
+            for name, (owner, until) in claims.items():
+                row = FileRow(session_id="pi-test-1", kind=FileKind.GOPRO, name=name, bytes=1)
+                row.state, row.checked_by, row.check_until = FileState.CHECKING, owner, until
+                db.add(row)
+        b = start_server(root, log_path=tmp_path / "server-b.log")
+        with catalog.session() as db:
+            left = db.scalars(select(FileRow.name).where(FileRow.state == FileState.CHECKING))
+            assert list(left) == ["live.MP4"]
+        catalog.dispose()
+        assert "released 3 GoPro checks" in (tmp_path / "server-b.log").read_text()
+    finally:
+        for srv in (a, b):
+            if srv is not None:
+                srv.stop()
