@@ -21,7 +21,7 @@ slam_app = typer.Typer(help="SLAM tools (docs/slam.md)", no_args_is_help=True)
 app.add_typer(slam_app, name="slam")
 policy_app = typer.Typer(help="Trained policies", no_args_is_help=True)
 app.add_typer(policy_app, name="policy")
-job_app = typer.Typer(help="Background jobs (docs/pipeline.md, Jobs)", no_args_is_help=True)
+job_app = typer.Typer(help="Background jobs (docs/deployment.md)", no_args_is_help=True)
 app.add_typer(job_app, name="job")
 err = Console(stderr=True)
 

@@ -11,7 +11,7 @@ A kind may follow another (`JobKind.follows`): when a job of the followed kind i
 a verified session, the follow-ups whose needed files (`JobKind.needs`) the session holds
 are queued; a follow-up is queued again when such a file arrives later.
 
-A job is cancelled by `cancel_job` (docs/pipeline.md, "Jobs"): a queued one at once; a
+A job is cancelled by `cancel_job` (docs/deployment.md, "Cancelling a job"): a queued one at once; a
 running one is marked `cancelling` with a deadline (the grace period) in its lease. Its
 next progress report raises `JobCancelled` in the job, which unwinds it (its `finally`
 blocks clean up) and records it `cancelled`; a worker that does not report by the deadline
