@@ -1,7 +1,8 @@
 """Cancelling jobs on the real server: a queued job at once, a running one at its next
 progress report, one that does not report by a kill of its worker; the API's and the
-CLI's answers for jobs that are unknown or have ended. The job kinds are synth.job_gates'
-(each waits for the test's cancel, so no assertion depends on timing)."""
+CLI's answers for jobs that are unknown or have ended; on SQLite and on PostgreSQL. The job
+kinds are synth.job_gates' (each waits for the test's cancel, so no assertion depends on
+timing)."""
 
 from __future__ import annotations
 
@@ -19,12 +20,20 @@ from synth.live import live_server
 GRACE_S = 2  # a cancelled job that does not report is killed after this
 
 
-@pytest.fixture(scope="module")
-def srv(tmp_path_factory):
+@pytest.fixture(scope="module", params=["sqlite", "postgresql"])
+def srv(request, tmp_path_factory):
+    """The server with the gate kinds, on an SQLite catalog and on a PostgreSQL one."""
     env = {"VITAMIN_JOB_WORKERS": "1", "VITAMIN_JOB_CANCEL_GRACE_S": str(GRACE_S)}
-    live = live_server(tmp_path_factory.mktemp("cancel"), env=env, module="synth.job_gates")
-    yield live
-    live.proc.stop()
+    mp = pytest.MonkeyPatch()
+    if request.param == "postgresql":
+        env["VITAMIN_DATABASE_URL"] = request.getfixturevalue("postgres").new_database()
+        mp.setenv("VITAMIN_DATABASE_URL", env["VITAMIN_DATABASE_URL"])  # for the CLI, tokens
+    try:
+        live = live_server(tmp_path_factory.mktemp("cancel"), env=env, module="synth.job_gates")
+        yield live
+        live.proc.stop()
+    finally:
+        mp.undo()
 
 
 def queue(live, kind: str, **params) -> int:
