@@ -11,11 +11,11 @@ A kind may follow another (`JobKind.follows`): when a job of the followed kind i
 a verified session, the follow-ups whose needed files (`JobKind.needs`) the session holds
 are queued; a follow-up is queued again when such a file arrives later.
 
-A job is cancelled by `cancel_job` (docs/deployment.md, "Cancelling a job"): a queued one at once; a
-running one is marked `cancelling` with a deadline (the grace period) in its lease. Its
-next progress report raises `JobCancelled` in the job, which unwinds it (its `finally`
-blocks clean up) and records it `cancelled`; a worker that does not report by the deadline
-is killed by the executor that runs it. A cancelled job queues no follow-ups.
+A job is cancelled by `cancel_job` (docs/deployment.md, "Cancelling a job"): a queued one
+at once; a running one is marked `cancelling` with a deadline (the grace period) in its
+lease. Its next progress report raises `JobCancelled` in the job, which unwinds it (its
+`finally` blocks clean up) and records it `cancelled`; a worker that does not report by the
+deadline is killed by the executor that runs it. A cancelled job queues no follow-ups.
 """
 
 from __future__ import annotations
@@ -585,7 +585,8 @@ class EmbeddedExecutor:
             "without a progress report",
         )
         for j in others:
-            self._requeue(j)
+            self._requeue(j)  # a running one; one being cancelled too is now cancelled
+            self._settle_cancelled(j, "cancelled (its worker stopped)")
         self._wake.set()
 
     def _cancel_unstarted(self, job_id: int) -> None:
