@@ -25,7 +25,8 @@ browser:
 		|| echo "warning: could not install chromium; the browser tests will skip"
 
 # Debian's PostgreSQL server for the catalog tests on PostgreSQL (the tests start their own,
-# tests/conftest.py, on a temporary directory). Without root or apt they skip with a reason (fail under CI=true).
+# tests/conftest.py, on a temporary directory). Without root or apt they skip with a reason
+# (fail under CI=true).
 postgres:
 	@ls /usr/lib/postgresql/*/bin/pg_ctl >/dev/null 2>&1 || \
 		(apt-get update -qq && apt-get install -y -qq postgresql) \
