@@ -62,7 +62,7 @@ class UploadState(StrEnum):
 class JobState(StrEnum):
     QUEUED = "queued"
     RUNNING = "running"
-    CANCELLING = "cancelling"  # asked to stop; `lease_until` is then the kill deadline
+    CANCELLING = "cancelling"  # asked to stop; `lease_until` is then the request's time
     DONE = "done"
     FAILED = "failed"
     CANCELLED = "cancelled"

@@ -131,8 +131,8 @@ def job_cancel(
     job_id: int = typer.Argument(..., help="the job's id (`job list`, the web pages)"),
     data: Path | None = DataOpt,
 ) -> None:
-    """Cancel a job: a queued one at once, a running one within the grace period (the
-    server running it stops it; VITAMIN_JOB_CANCEL_GRACE_S)."""
+    """Cancel a job: a queued one at once, a running one soon (the server running it stops
+    it, killing it after its VITAMIN_JOB_CANCEL_GRACE_S)."""
     from server.job_kinds import JOB_KINDS
     from server.jobs import JobError, cancel_job
     from server.storage import DataRoot
@@ -140,9 +140,7 @@ def job_cancel(
     settings = _settings(data)
     catalog = _catalog(settings)
     try:
-        state = cancel_job(
-            catalog, DataRoot(settings.data), JOB_KINDS, job_id, settings.job_cancel_grace_s
-        )
+        state = cancel_job(catalog, DataRoot(settings.data), JOB_KINDS, job_id)
     except JobError as exc:
         _fail(str(exc))
     typer.echo(f"job {job_id} {state}")

@@ -25,8 +25,7 @@ class ServerContext:
     @property
     def queue(self) -> JobQueue:
         """Where requests queue jobs: the configured attempts, and a wake-up for the executor."""
-        s = self.settings
-        return JobQueue(self.kinds, s.job_max_attempts, self.executor.wake, s.job_cancel_grace_s)
+        return JobQueue(self.kinds, self.settings.job_max_attempts, self.executor.wake)
 
 
 def get_context(request: Request) -> ServerContext:

@@ -12,10 +12,10 @@ a verified session, the follow-ups whose needed files (`JobKind.needs`) the sess
 are queued; a follow-up is queued again when such a file arrives later.
 
 A job is cancelled by `cancel_job` (docs/deployment.md, "Cancelling a job"): a queued one
-at once; a running one is marked `cancelling` with a deadline (the grace period) in its
-lease. Its next progress report raises `JobCancelled` in the job, which unwinds it (its
-`finally` blocks clean up) and records it `cancelled`; a worker that does not report by the
-deadline is killed by the executor that runs it. A cancelled job queues no follow-ups.
+at once; a running one is marked `cancelling`, its lease becoming the time of the request.
+Its next progress report raises `JobCancelled` in the job, which unwinds it (its `finally`
+blocks clean up) and records it `cancelled`; a worker that has not stopped within the
+executor's grace period is killed by it. A cancelled job queues no follow-ups.
 """
 
 from __future__ import annotations
@@ -118,13 +118,12 @@ class JobQueue:
     kinds: KindTable
     max_attempts: int = 3
     wake: Callable[[], None] = lambda: None
-    cancel_grace_s: float = 30.0
 
     def add(self, db: DbSession, kind: str, session_id: str | None, **params: Any) -> Job:
         return enqueue(db, kind, session_id, self.max_attempts, params or None)
 
     def cancel(self, catalog: Catalog, root: DataRoot, job_id: int) -> None:
-        cancel_job(catalog, root, self.kinds, job_id, self.cancel_grace_s)
+        cancel_job(catalog, root, self.kinds, job_id)
         self.wake()
 
 
@@ -197,11 +196,9 @@ def _function(name: str) -> Callable:
     return getattr(importlib.import_module(module), attr)
 
 
-def cancel_job(
-    catalog: Catalog, root: DataRoot, kinds: KindTable, job_id: int, grace_s: float
-) -> str:
-    """Cancel a job: a queued one at once, a running one within `grace_s` (its next progress
-    report stops it; its executor kills it after the deadline). Returns the new state.
+def cancel_job(catalog: Catalog, root: DataRoot, kinds: KindTable, job_id: int) -> str:
+    """Cancel a job: a queued one at once, a running one soon (its next progress report stops
+    it; its executor kills it after its grace period). Returns the new state.
 
     Raises UnknownJob, or JobFinished for a job that has already ended. Asking again while
     it is `cancelling` changes nothing."""
@@ -220,7 +217,7 @@ def cancel_job(
                 values = {"state": JobState.CANCELLED, "finished_at": t,
                           "message": "cancelled before it started"}  # fmt: skip
             else:
-                values = {"state": JobState.CANCELLING, "lease_until": t + grace_s,
+                values = {"state": JobState.CANCELLING, "lease_until": t,
                           "message": "cancelling"}  # fmt: skip
             guard = (Job.id == job_id) & (Job.state == state)
             changed = db.execute(update(Job).where(guard).values(**values)).rowcount
@@ -532,9 +529,10 @@ class EmbeddedExecutor:
                     log.info("job %d lost its worker: %s", job.id, values["message"])
 
     def _enforce_cancels(self) -> None:
-        """Stop the workers of cancelled jobs that did not stop by their deadline, and end
-        the cancel of a job whose executor is gone (its deadline is a lease past)."""
-        t = now()
+        """Stop the workers of cancelled jobs that did not stop within the grace period (a
+        `cancelling` job's lease is the time of the request), and end the cancel of a job
+        whose executor is gone (a lease past that)."""
+        overdue = now() - self.cancel_grace_s  # asked before this: past the grace period
         with self._lock:
             ours = {j for j, f in self._inflight.items() if not f.done()}
         with self.catalog.session() as db:
@@ -544,14 +542,14 @@ class EmbeddedExecutor:
             rows = db.execute(
                 select(Job.id, Job.state, Job.lease_until, Job.worker).where(cancelling)
             ).all()
-        for job_id, state, deadline, worker in rows:
-            deadline = deadline or 0.0
+        for job_id, state, asked, worker in rows:
+            asked = asked or 0.0
             if job_id in ours:
-                if state == JobState.CANCELLED or deadline < t:
+                if state == JobState.CANCELLED or asked < overdue:
                     self._stop_worker(job_id, worker)
                 elif worker is None:
                     self._cancel_unstarted(job_id)
-            elif deadline + self.lease_s < t:
+            elif asked + self.lease_s < overdue:
                 self._settle_cancelled(job_id, "cancelled (the server running it was lost)")
 
     def _stop_worker(self, job_id: int, worker: str | None) -> None:

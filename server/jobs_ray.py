@@ -10,8 +10,8 @@ Ray's own retries are off: a task whose worker died fails its future, the job's 
 released, and the reaper queues it again under `max_attempts`, as with the embedded one.
 
 A cancelled job stops as in the embedded executor (its next progress report raises in the
-task); a task not started yet is dropped with `ray.cancel`, and one that does not report by
-the deadline is killed with `ray.cancel(force=True)`, which ends only its own worker.
+task); a task not started yet is dropped with `ray.cancel`, and one that has not stopped within
+the grace period is killed with `ray.cancel(force=True)`, which ends only its own worker.
 """
 
 from __future__ import annotations

@@ -133,7 +133,7 @@ def cancel_job(
     ctx: ServerContext = Depends(get_context),
 ) -> JobView:
     """Cancel a job (user tokens only): a queued one at once (`cancelled`), a running one
-    within the grace period (`cancelling`, then `cancelled`); 409 for one that has ended."""
+    soon (`cancelling`, then `cancelled`); 409 for one that has ended."""
     require_user(principal)
     try:
         ctx.queue.cancel(ctx.catalog, ctx.root, job_id)

@@ -91,7 +91,7 @@ def test_a_cancelled_job_stops_its_ray_task(ray_executor):
     held, stuck = _queue(catalog, "hold"), _queue(catalog, "stuck")
     for job_id in (held, stuck):
         _until(lambda j=job_id: worker(j), 120)
-        cancel_job(catalog, executor.root, KINDS, job_id, grace_s=1.0)
+        cancel_job(catalog, executor.root, KINDS, job_id)
     job = _wait_final(catalog, held)
     assert (job.state, job.message) == ("cancelled", "cancelled by request")
     job = _wait_final(catalog, stuck)

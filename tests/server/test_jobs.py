@@ -223,14 +223,14 @@ def test_killing_a_cancelled_job_does_not_cost_its_neighbour_an_attempt(gated):
     held, stuck = _queue(catalog, "hold"), _queue(catalog, "stuck")
     first = _until(lambda: _job(catalog, held).worker, "the held job to start")
     _until(lambda: _job(catalog, stuck).worker, "the stuck job to start")
-    assert cancel_job(catalog, root, GATES, stuck, grace_s=1.0) == "cancelling"
+    assert cancel_job(catalog, root, GATES, stuck) == "cancelling"
     job = _until(lambda: (j := _job(catalog, stuck)).state == "cancelled" and j, "the kill")
     assert "its worker was killed" in job.message
     # the pool went down with the killed worker: the other job runs again, same attempt
     again = _until(lambda: (j := _job(catalog, held)).worker not in (None, first) and j,
                    "the held job to start again")  # fmt: skip
     assert again.state == "running" and again.attempts == 1
-    cancel_job(catalog, root, GATES, held, grace_s=30.0)
+    cancel_job(catalog, root, GATES, held)
     assert _wait_final(catalog, held).state == "cancelled"
 
 
@@ -242,13 +242,13 @@ def test_a_cancelled_job_queues_no_follow_ups(gated):
     executor.wake()
     for job_id in (hold, late):
         _until(lambda j=job_id: _job(catalog, j).worker, f"job {job_id} to start")
-        cancel_job(catalog, root, GATES, job_id, grace_s=30.0)
+        cancel_job(catalog, root, GATES, job_id)
     assert _wait_final(catalog, hold).state == "cancelled"
     done = _wait_final(catalog, late)  # it finished before it could be stopped
     assert (done.state, done.message) == ("done", "finished anyway (finished before the "
                                           "cancel took effect)")  # fmt: skip
     assert set(_jobs_of(catalog, "s-1")) == {"hold", "finish_anyway"}  # no follow-ups
     with pytest.raises(JobFinished, match="already ended: done"):
-        cancel_job(catalog, root, GATES, late, grace_s=30.0)
+        cancel_job(catalog, root, GATES, late)
     with pytest.raises(UnknownJob):
-        cancel_job(catalog, root, GATES, 999, grace_s=30.0)
+        cancel_job(catalog, root, GATES, 999)
