@@ -22,7 +22,17 @@ from pathlib import Path
 
 import psutil
 
-from server.exports.frames import Sink, plan_blocks, render_blocks, spool_tactile
+from server.exports.frames import (
+    ImageSettings,
+    Sink,
+    _decode_block,
+    crop_resize,
+    mask,
+    plan_blocks,
+    render_blocks,
+    spool_tactile,
+    tactile_image,
+)
 from server.exports.images import settings_of, tactile_names
 from server.exports.plan import plan_export
 from server.exports.registry import get_format
@@ -81,6 +91,60 @@ def limit_fps(session_dir: Path, options: ExportOptions, scratch: Path) -> float
     return n / (time.perf_counter() - t0)
 
 
+def stage_costs(session_dir: Path, options: ExportOptions, scratch: Path) -> dict[str, float]:
+    """Milliseconds of one core per GoPro frame for each part of a worker's work, on the
+    plan's first block, in this process (where the time goes)."""
+    import av
+    import cv2
+
+    from server.exports.jpegxl import umi_compressor
+    from server.exports.video import write_piece
+
+    cv2.setNumThreads(1)
+    plan = plan_export([session_dir], get_format("pretrain"), "all", options)
+    spool = spool_tactile(plan, scratch)
+    block = plan_blocks(plan, spool, scratch, tactile_names(plan))[0][0]
+    settings = settings_of(options)
+    n = block.count
+    t = {}
+    t0 = time.perf_counter()
+    plain = ImageSettings(settings.size, settings.tactile_size, mask_gripper=False)
+    raw = list(_decode_block(block, plain))
+    t["GoPro decode + crop + resize, no mask"] = time.perf_counter() - t0
+    with av.open(block.chapter) as c:
+        frame = next(c.decode(video=0))
+    t0 = time.perf_counter()
+    for _ in range(n):
+        img = frame.to_ndarray(format="rgb24")
+    t["  of which to_ndarray(rgb24) at full size"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    for _ in range(n):
+        crop_resize(mask(img.copy(), settings), settings.size)
+    t["GoPro mask + crop + resize (incl. a copy)"] = time.perf_counter() - t0
+    fd = os.open(block.spool, os.O_RDONLY)
+    refs = {r for refs in block.tactile.values() for r in refs}
+    jpegs = [os.pread(fd, ln, off) for off, ln in refs]
+    os.close(fd)
+    t0 = time.perf_counter()
+    tactile = [tactile_image(j, settings.tactile_size) for j in jpegs]
+    t["tactile decode + resize (distinct frames)"] = time.perf_counter() - t0
+    codec = umi_compressor(options.compression_level, options.jpegxl_effort)
+    t0 = time.perf_counter()
+    for img in raw:
+        codec.encode(img)
+    t[f"JPEG XL GoPro (effort {options.jpegxl_effort})"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    for img in tactile:
+        codec.encode(img)
+    t[f"JPEG XL tactile, distinct frames (effort {options.jpegxl_effort})"] = (
+        time.perf_counter() - t0
+    )
+    t0 = time.perf_counter()
+    write_piece(raw, scratch / "piece.mp4", settings.size, 60)
+    t["H.264 GoPro (LeRobot)"] = time.perf_counter() - t0
+    return {k: v / n * 1e3 for k, v in t.items()}
+
+
 def run_format(session_dir: Path, fmt: str, out: Path, options: ExportOptions) -> dict:
     with PeakRss() as rss:
         t0 = time.perf_counter()
@@ -96,16 +160,17 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--quick", action="store_true", help="30 s and 60 s sessions")
     ap.add_argument("--lengths", default="", help="session lengths in s, comma separated")
     ap.add_argument("--workers", type=int, default=0)
-    ap.add_argument("--runs", default="umi,umi-e3,pretrain,lerobot", help="which exports")
+    ap.add_argument("--runs", default="umi,umi-e7,pretrain,lerobot", help="which exports")
+    ap.add_argument("--profile", action="store_true", help="ms per frame of each part")
     args = ap.parse_args(argv if argv is not None else [])
     lengths = [float(x) for x in args.lengths.split(",") if x] or (
         [30.0, 60.0] if args.quick else [60.0, 120.0]
     )
     workers = args.workers or os.cpu_count() or 1
     base = ExportOptions(workers=workers)
-    e3 = base.model_copy(update={"jpegxl_effort": 3})  # same size, about 3x faster encoding
-    known = {"umi": ("umi", base), "umi-e3": ("umi", e3), "pretrain": ("pretrain", base),
-             "pretrain-e3": ("pretrain", e3), "lerobot": ("lerobot", base)}  # fmt: skip
+    e7 = base.model_copy(update={"jpegxl_effort": None})  # libjxl's default, UMI's script's
+    known = {"umi": ("umi", base), "umi-e7": ("umi", e7), "pretrain": ("pretrain", base),
+             "lerobot": ("lerobot", base)}  # fmt: skip
     runs = [known[r] for r in args.runs.split(",")]
     print(f"GoPro {GOPRO_SIZE[0]}x{GOPRO_SIZE[1]} 59.94 fps, tactile 80x60 JPEG at 30 fps, "
           f"224x224 output, {workers} worker processes")  # fmt: skip
@@ -120,8 +185,11 @@ def main(argv: list[str] | None = None) -> None:
             scratch.mkdir()
             limit = limit_fps(session.session_dir, base, scratch)
             print(f"  limit (decode + resize, nothing written): {limit:7.1f} frames/s")
+            if args.profile:
+                for part, ms in stage_costs(session.session_dir, base, scratch).items():
+                    print(f"    {part:<48} {ms:6.2f} ms per GoPro frame")
             for fmt, options in runs:
-                label = fmt + (f" (effort {options.jpegxl_effort})" * bool(options.jpegxl_effort))
+                label = fmt if fmt == "lerobot" else f"{fmt} (effort {options.jpegxl_effort or 7})"
                 target = tmp / f"{fmt}-{length:.0f}" / "dataset"
                 r = run_format(session.session_dir, fmt, target, options)
                 print(f"  {label:<17} {r['fps']:7.1f} frames/s = {r['fps'] / limit:4.2f} of the "

@@ -1,8 +1,8 @@
 """Tiny exports in the layouts the trainers read (docs/training.md), with tasks whose answer
 only the tactile images show: for the trainers' tests, the demo and the benchmark.
 
-`write_replay_buffer` writes zarr (format 2) as the export does: a ZipStore with `data/` and
-`meta/episode_ends`, one image per chunk compressed with the JpegXl codec id UMI registers.
+`write_replay_buffer` writes them with the export's own replay-buffer writer
+(`server.exports.replay_buffer`); the key names are the export's (`server.exports.keys`).
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from server.trainers import dataset as ds
+from server.exports import keys
 
 QUADRANTS = 4  # what a tactile image shows: a pressed blob in one of 4 quadrants
 TINTS = np.array([[200, 60, 60], [60, 200, 60], [60, 60, 200], [200, 200, 60]], np.uint8)
@@ -43,27 +43,23 @@ def write_replay_buffer(
     jpegxl_level: int | None = None,
     lossless: bool = True,
 ) -> Path:
-    """Write `arrays` (images: (N, H, W, 3) uint8) as a `dataset.zarr.zip`."""
-    import zarr
+    """Write `arrays` (images: (N, H, W, 3) uint8) as a `dataset.zarr.zip`, with the
+    export's own writer (lossless JPEG XL at effort 1 by default: exact and quick)."""
+    from server.exports.replay_buffer import ReplayBufferWriter
 
-    from server.exports.jpegxl import JpegXl
-
-    ds.register_jpegxl()
-    codec = JpegXl(level=jpegxl_level, lossless=lossless, effort=1)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    store = zarr.ZipStore(str(path), mode="w")
+    writer = ReplayBufferWriter(path, episode_ends)
     try:
-        root = zarr.group(store)
-        data, meta = root.create_group("data"), root.create_group("meta")
-        meta.array(ds.EPISODE_ENDS, np.asarray(episode_ends, np.int64), compressor=None)
         for key, value in arrays.items():
             if value.dtype == np.uint8 and value.ndim == 4:
-                data.array(key, value, chunks=(1, *value.shape[1:]), compressor=codec)
+                size = (value.shape[2], value.shape[1])
+                writer.image_array(key, size, jpegxl_level, effort=1, lossless=lossless)
+                writer.fill(key, value)
             else:
-                data.array(key, value, chunks=value.shape, compressor=None)
+                writer.lowdim(key, value)
     finally:
-        store.close()
+        writer.close()
     return path
 
 
@@ -109,7 +105,12 @@ def pretrain_set(
             future[i] = min(i + 1, (e + 1) * frames - 1)
             labels[i] = e % len(TOP_COLOURS), quadrants[k]
     ends = np.arange(1, episodes + 1) * frames
-    arrays = {ds.RGB: rgb, ds.LEFT_TACTILE: left, ds.RIGHT_TACTILE: right, ds.FUTURE_INDEX: future}
+    arrays = {
+        keys.RGB: rgb,
+        keys.LEFT_TACTILE: left,
+        keys.RIGHT_TACTILE: right,
+        keys.FUTURE_INDEX: future,
+    }
     return write_replay_buffer(path, arrays, ends), labels
 
 
@@ -168,13 +169,13 @@ def umi_set(
     start_pose = np.concatenate([pos, rot], axis=1)[np.repeat(ends - frames, frames)]
     end_pose = np.concatenate([pos, rot], axis=1)[np.repeat(ends - 1, frames)]
     arrays = {
-        ds.EEF_POS: pos,
-        ds.EEF_ROT: rot,
-        ds.GRIPPER_WIDTH: width,
-        ds.DEMO_START_POSE: start_pose.astype(np.float64),
-        "robot0_demo_end_pose": end_pose.astype(np.float64),
-        ds.RGB: rgb,
-        ds.LEFT_TACTILE: left,
-        ds.RIGHT_TACTILE: right,
+        keys.EEF_POS: pos,
+        keys.EEF_ROT: rot,
+        keys.GRIPPER_WIDTH: width,
+        keys.DEMO_START_POSE: start_pose.astype(np.float64),
+        keys.DEMO_END_POSE: end_pose.astype(np.float64),
+        keys.RGB: rgb,
+        keys.LEFT_TACTILE: left,
+        keys.RIGHT_TACTILE: right,
     }
     return write_replay_buffer(path, arrays, ends)

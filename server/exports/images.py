@@ -8,15 +8,12 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from server.exports.frames import ImageSettings, Sink, plan_blocks, render_blocks, spool_tactile
+from server.exports.keys import IMAGE_KEY_OF as IMAGE_KEYS
 from server.exports.plan import TACTILE, ExportPlan
 from server.exports.spec import ExportOptions, Progress
 
 if TYPE_CHECKING:
     from server.exports.replay_buffer import ReplayBufferWriter
-
-# the image keys of camera0 (ViTaMIn-B's names for the fingers' tactile images)
-IMAGE_KEYS = {"gopro": "camera0_rgb", "tactile_left": "camera0_left_tactile",
-              "tactile_right": "camera0_right_tactile"}  # fmt: skip
 
 
 def settings_of(options: ExportOptions) -> ImageSettings:

@@ -90,10 +90,12 @@ class JpegXl(Codec):
         )
 
 
-def umi_compressor(level: int = DEFAULT_LEVEL, effort: int | None = None) -> JpegXl:
+def umi_compressor(
+    level: int | None = DEFAULT_LEVEL, effort: int | None = None, lossless: bool = False
+) -> JpegXl:
     """The compressor UMI's replay-buffer script gives its image arrays (`effort` None
     there: libjxl's default; 3 encodes about 3x faster at the same size)."""
-    return JpegXl(level=level, effort=effort, numthreads=1)
+    return JpegXl(level=level, effort=effort, lossless=lossless, numthreads=1)
 
 
 def register() -> None:

@@ -1,8 +1,10 @@
 """`--format lerobot`: a LeRobot v3.0 dataset folder.
 
 - `meta/info.json` (codebase_version v3.0), `meta/stats.json`, `meta/tasks.parquet`,
-  `meta/episodes/chunk-000/file-000.parquet`, `data/chunk-000/file-NNN.parquet`,
-  `videos/<camera key>/chunk-000/file-NNN.mp4` (H.264);
+  `meta/episodes/chunk-000/file-000.parquet`, `data/chunk-CCC/file-FFF.parquet`,
+  `videos/<camera key>/chunk-CCC/file-FFF.mp4` (H.264); data and video files roll over to
+  the next file (and chunk, every `chunks_size` files) past `data_files_size_in_mb` and
+  `video_files_size_in_mb`, at episode boundaries, by LeRobot 0.4's own rules;
 - `observation.state`: TCP position (3), rotation vector (3), gripper width (1), float32;
 - `action`: the next frame's state, absolute (the last frame repeats its own); UMI's
   relative-action convention (each action relative to the current TCP pose) is the
@@ -27,9 +29,7 @@ from server.exports.spec import ExportFormat, ExportOptions, ExportStats, Progre
 from server.exports.video import CODEC, VideoJoiner
 
 CODEBASE_VERSION = "v3.0"
-CHUNKS_SIZE = 1000
-DATA_FILE_MB = 100
-VIDEO_FILE_MB = 200
+MB = 1024**2  # LeRobot's megabyte (lerobot.datasets.utils.get_file_size_in_mb)
 DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
 EPISODES_PATH = "meta/episodes/chunk-000/file-000.parquet"
@@ -107,54 +107,120 @@ def _fixed(values: np.ndarray):
     return pa.FixedSizeListArray.from_arrays(flat, values.shape[1])
 
 
-def write_data(root: Path, plan: ExportPlan, states: list[np.ndarray], fps: int) -> dict:
-    import pyarrow as pa  # the export extra
-    import pyarrow.parquet as pq
+def next_file(chunk: int, file: int, chunks_size: int) -> tuple[int, int]:
+    """LeRobot's `update_chunk_file_indices`: the next file, in the next chunk when full."""
+    return (chunk + 1, 0) if file == chunks_size - 1 else (chunk, file + 1)
 
+
+class _Data:
+    """The frames' rows, one parquet row group per episode, rolled over as LeRobot's
+    `_save_episode_data` does: before an episode, when the current file's size plus the
+    episode at the file's mean bytes per frame reaches `data_files_size_in_mb`."""
+
+    def __init__(self, root: Path, options: ExportOptions) -> None:
+        self.root, self.options = root, options
+        self.chunk = self.file = 0
+        self.writer = None
+        self.file_frames = 0
+
+    def _path(self) -> Path:
+        return self.root / DATA_PATH.format(chunk_index=self.chunk, file_index=self.file)
+
+    def append(self, table) -> dict:
+        import pyarrow.parquet as pq
+
+        if self.writer is not None:
+            size = self._path().stat().st_size / MB
+            per_frame = size / self.file_frames if self.file_frames else 0.0
+            if size + per_frame * table.num_rows >= self.options.data_files_size_in_mb:
+                self.close()
+                self.chunk, self.file = next_file(self.chunk, self.file, self.options.chunks_size)
+        if self.writer is None:
+            self._path().parent.mkdir(parents=True, exist_ok=True)
+            self.writer = pq.ParquetWriter(
+                self._path(), schema=table.schema, compression="snappy", use_dictionary=True
+            )
+            self.file_frames = 0
+        self.writer.write_table(table)
+        self.file_frames += table.num_rows
+        return {"data/chunk_index": self.chunk, "data/file_index": self.file}
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
+            self.writer = None
+
+
+def write_data(root: Path, states: list[np.ndarray], fps: int, options: ExportOptions):
+    """The data files; returns per episode its `data/` location, and the stats."""
+    import pyarrow as pa  # the export extra
+
+    data, where, start = _Data(root, options), [], 0
+    try:
+        for i, state in enumerate(states):
+            n = len(state)
+            frame_index = np.arange(n)
+            table = pa.table(
+                {
+                    "observation.state": _fixed(state),
+                    "action": _fixed(np.concatenate([state[1:], state[-1:]])),
+                    "timestamp": pa.array((frame_index / fps).astype(np.float32)),
+                    "frame_index": pa.array(frame_index.astype(np.int64)),
+                    "episode_index": pa.array(np.full(n, i, np.int64)),
+                    "index": pa.array(np.arange(start, start + n, dtype=np.int64)),
+                    "task_index": pa.array(np.zeros(n, np.int64)),
+                }
+            )
+            where.append(data.append(table))
+            start += n
+    finally:
+        data.close()
     state = np.concatenate(states)
     action = np.concatenate([np.concatenate([s[1:], s[-1:]]) for s in states])
     frame_index = np.concatenate([np.arange(len(s)) for s in states])
-    table = pa.table(
-        {
-            "observation.state": _fixed(state),
-            "action": _fixed(action),
-            "timestamp": pa.array((frame_index / fps).astype(np.float32)),
-            "frame_index": pa.array(frame_index.astype(np.int64)),
-            "episode_index": pa.array(
-                np.concatenate([np.full(len(s), i) for i, s in enumerate(states)]).astype(np.int64)
-            ),
-            "index": pa.array(np.arange(len(state), dtype=np.int64)),
-            "task_index": pa.array(np.zeros(len(state), np.int64)),
-        }
-    )
-    path = root / DATA_PATH.format(chunk_index=0, file_index=0)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    pq.write_table(table, path)
-    return {"observation.state": _vector_stats(state), "action": _vector_stats(action),
-            "timestamp": _vector_stats(table["timestamp"].to_numpy()[:, None]),
-            "frame_index": _vector_stats(frame_index[:, None].astype(np.float64)),
-            "index": _vector_stats(np.arange(len(state), dtype=np.float64)[:, None])}  # fmt: skip
+    timestamp = (frame_index / fps).astype(np.float32)
+    stats = {"observation.state": _vector_stats(state), "action": _vector_stats(action),
+             "timestamp": _vector_stats(timestamp[:, None]),
+             "frame_index": _vector_stats(frame_index[:, None].astype(np.float64)),
+             "index": _vector_stats(np.arange(len(state), dtype=np.float64)[:, None])}  # fmt: skip
+    return where, stats
 
 
 class _Videos:
-    """One joined MP4 per camera, rolled to a new file at an episode boundary past 200 MB."""
+    """One MP4 per camera and file, rolled over as LeRobot's `_save_episode_video` does:
+    an episode starts a new file when the current file's size plus the episode's reaches
+    `video_files_size_in_mb` (sizes: the summed sizes of the pieces joined). An episode's
+    pieces are joined once all of them are written, when its size is known."""
 
-    def __init__(self, root: Path, names: list[str], fps: int) -> None:
-        self.root, self.fps = root, fps
-        self.file_index = dict.fromkeys(names, 0)
+    def __init__(self, root: Path, names: list[str], fps: int, options: ExportOptions) -> None:
+        self.root, self.fps, self.options = root, fps, options
+        self.where = {n: (0, 0) for n in names}  # chunk, file
+        self.bytes = dict.fromkeys(names, 0)
         self.joiners = {n: self._open(n) for n in names}
 
     def _open(self, name: str) -> VideoJoiner:
-        rel = VIDEO_PATH.format(video_key=CAMERA_KEYS[name], chunk_index=0,
-                                file_index=self.file_index[name])  # fmt: skip
+        chunk, file = self.where[name]
+        rel = VIDEO_PATH.format(video_key=CAMERA_KEYS[name], chunk_index=chunk, file_index=file)
         return VideoJoiner(self.root / rel, self.fps)
 
-    def start_episode(self) -> None:
-        for n, j in self.joiners.items():
-            if j.frames and j.path.stat().st_size > VIDEO_FILE_MB * 1e6:
-                j.close()
-                self.file_index[n] += 1
-                self.joiners[n] = self._open(n)
+    def add_episode(self, name: str, pieces: list[tuple[Path, int]]) -> dict:
+        """Join one episode's pieces (path, frames) of camera `name`; returns its entries."""
+        size = sum(p.stat().st_size for p, _ in pieces)
+        j = self.joiners[name]
+        if j.frames and (self.bytes[name] + size) / MB >= self.options.video_files_size_in_mb:
+            j.close()
+            self.where[name] = next_file(*self.where[name], self.options.chunks_size)
+            self.bytes[name] = 0
+            j = self.joiners[name] = self._open(name)
+        start = j.frames
+        for path, count in pieces:
+            j.append(path, count)
+        self.bytes[name] += size
+        key = CAMERA_KEYS[name]
+        chunk, file = self.where[name]
+        return {f"videos/{key}/chunk_index": chunk, f"videos/{key}/file_index": file,
+                f"videos/{key}/from_timestamp": start / self.fps,
+                f"videos/{key}/to_timestamp": j.frames / self.fps}  # fmt: skip
 
     def close(self) -> None:
         for j in self.joiners.values():
@@ -167,14 +233,13 @@ def write_lerobot(
     fps = round(plan.fps)
     names = ["gopro", *tactile_names(plan)]
     sizes = {n: options.image_size if n == "gopro" else options.tactile_size for n in names}
-    states = _states(plan)
     task = task_of(plan, options)
-    stats = write_data(dest, plan, states, fps)
+    data_where, stats = write_data(dest, _states(plan), fps, options)
     progress(0.0, "copying tactile frames")
     spool = spool_tactile(plan, scratch)
     per_episode = plan_blocks(plan, spool, scratch, names[1:])
     sink = Sink("mp4", directory=str(scratch), fps=fps)
-    videos = _Videos(dest, names, fps)
+    videos = _Videos(dest, names, fps, options)
     pixels = {n: np.zeros((4, 3)) for n in names}
     for acc in pixels.values():
         acc[2], acc[3] = np.inf, -np.inf
@@ -183,24 +248,20 @@ def write_lerobot(
         blocks = iter(render_blocks([b for bs in per_episode for b in bs],
                                     settings_of(options), sink, options.workers))  # fmt: skip
         for i, (e, bs) in enumerate(zip(plan.episodes, per_episode, strict=True)):
-            videos.start_episode()
-            row = _episode_row(i, len(e), start, task)
-            for n, j in videos.joiners.items():
-                row[f"videos/{CAMERA_KEYS[n]}/chunk_index"] = 0
-                row[f"videos/{CAMERA_KEYS[n]}/file_index"] = videos.file_index[n]
-                row[f"videos/{CAMERA_KEYS[n]}/from_timestamp"] = j.frames / fps
+            pieces: dict[str, list[tuple[Path, int]]] = {n: [] for n in names}
             for _ in bs:
                 out = next(blocks)
                 for n, piece in out.pieces.items():
-                    videos.joiners[n].append(Path(piece), out.count)
+                    pieces[n].append((Path(piece), out.count))
                     acc = pixels[n]
                     acc[:2] += out.pixel_stats[n][:2]
                     acc[2] = np.minimum(acc[2], out.pixel_stats[n][2])
                     acc[3] = np.maximum(acc[3], out.pixel_stats[n][3])
                 done += out.count
                 progress(done / plan.frames, f"{done} of {plan.frames} frames")
-            for n, j in videos.joiners.items():
-                row[f"videos/{CAMERA_KEYS[n]}/to_timestamp"] = j.frames / fps
+            row = _episode_row(i, len(e), start, task) | data_where[i]
+            for n in names:
+                row |= videos.add_episode(n, pieces[n])
             rows.append(row)
             start += len(e)
     finally:
@@ -209,7 +270,7 @@ def write_lerobot(
         w, h = sizes[n]
         sampled = plan.frames * len(range(0, w, 4)) * len(range(0, h, 4))
         stats[CAMERA_KEYS[n]] = _pixel_stats(pixels[n], sampled, plan.frames)
-    _write_meta(dest, plan, rows, task, features(sizes, fps), stats, fps)
+    _write_meta(dest, plan, rows, task, features(sizes, fps), stats, fps, options)
     keys = ["observation.state", "action", *(CAMERA_KEYS[n] for n in names)]
     return ExportStats(episodes=len(plan.episodes), frames=plan.frames, keys=keys)
 
@@ -219,8 +280,6 @@ def _episode_row(index: int, length: int, start: int, task: str) -> dict:
         "episode_index": index,
         "tasks": [task],
         "length": length,
-        "data/chunk_index": 0,
-        "data/file_index": 0,
         "dataset_from_index": start,
         "dataset_to_index": start + length,
         "meta/episodes/chunk_index": 0,
@@ -228,7 +287,7 @@ def _episode_row(index: int, length: int, start: int, task: str) -> dict:
     }
 
 
-def _write_meta(root: Path, plan, rows, task, feats, stats, fps) -> None:
+def _write_meta(root: Path, plan, rows, task, feats, stats, fps, options) -> None:
     import pandas as pd
     import pyarrow as pa
     import pyarrow.parquet as pq
@@ -243,9 +302,9 @@ def _write_meta(root: Path, plan, rows, task, feats, stats, fps) -> None:
         "total_episodes": len(rows),
         "total_frames": plan.frames,
         "total_tasks": 1,
-        "chunks_size": CHUNKS_SIZE,
-        "data_files_size_in_mb": DATA_FILE_MB,
-        "video_files_size_in_mb": VIDEO_FILE_MB,
+        "chunks_size": options.chunks_size,
+        "data_files_size_in_mb": _number(options.data_files_size_in_mb),
+        "video_files_size_in_mb": _number(options.video_files_size_in_mb),
         "fps": fps,
         "splits": {"train": f"0:{len(rows)}"},
         "data_path": DATA_PATH,
@@ -254,6 +313,10 @@ def _write_meta(root: Path, plan, rows, task, feats, stats, fps) -> None:
     }
     (meta / "info.json").write_text(json.dumps(info, indent=4))
     (meta / "stats.json").write_text(json.dumps(stats, indent=4))
+
+
+def _number(x: float) -> int | float:
+    return int(x) if float(x).is_integer() else x  # LeRobot writes integers
 
 
 FORMAT = ExportFormat(

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from server.exports.images import episode_ends, write_images
+from server.exports.keys import FUTURE_INDEX
 from server.exports.plan import ExportPlan
 from server.exports.spec import ExportFormat, ExportOptions, ExportStats, Progress
 
@@ -35,13 +36,13 @@ def write_pretrain(
     offset = max(1, round(options.future_offset_s * plan.fps))
     writer = ReplayBufferWriter(dest, ends)
     try:
-        writer.lowdim("future_index", future_index(ends, offset))
+        writer.lowdim(FUTURE_INDEX, future_index(ends, offset))
         images = write_images(plan, writer, scratch, options, progress)
     finally:
         writer.close()
     verify(dest)
     return ExportStats(
-        episodes=len(plan.episodes), frames=plan.frames, keys=["future_index", *images]
+        episodes=len(plan.episodes), frames=plan.frames, keys=[FUTURE_INDEX, *images]
     )
 
 

@@ -20,6 +20,7 @@ import zarr
 
 from server.exports.errors import ExportError
 from server.exports.jpegxl import register, umi_compressor
+from server.exports.keys import EPISODE_ENDS
 
 TARGET_CHUNK_BYTES = 2e6
 
@@ -42,7 +43,7 @@ class ReplayBufferWriter:
         self.root = zarr.group(store=self.store)
         self.data = self.root.create_group("data")
         meta = self.root.create_group("meta")
-        meta.array("episode_ends", ends, dtype=np.int64, compressor=None)
+        meta.array(EPISODE_ENDS, ends, dtype=np.int64, compressor=None)
         self.images: dict[str, tuple[int, int]] = {}
 
     def lowdim(self, name: str, values: np.ndarray) -> None:
@@ -53,7 +54,12 @@ class ReplayBufferWriter:
         self.data.array(name, values, chunks=chunks, compressor=None)
 
     def image_array(
-        self, name: str, size: tuple[int, int], level: int, effort: int | None = None
+        self,
+        name: str,
+        size: tuple[int, int],
+        level: int | None,
+        effort: int | None = None,
+        lossless: bool = False,
     ) -> None:
         w, h = size
         self.data.create_dataset(
@@ -61,9 +67,13 @@ class ReplayBufferWriter:
             shape=(self.n, h, w, 3),
             chunks=(1, h, w, 3),
             dtype=np.uint8,
-            compressor=umi_compressor(level, effort),
+            compressor=umi_compressor(level, effort, lossless),
         )
         self.images[name] = (h, w)
+
+    def fill(self, name: str, images: np.ndarray) -> None:
+        """A whole image array from memory, encoded here (small sets: `synth.datasets`)."""
+        self.data[name][:] = images
 
     def put_chunk(self, name: str, step: int, encoded: bytes) -> None:
         self.store[f"data/{name}/{step}.0.0.0"] = encoded
@@ -79,7 +89,7 @@ def verify(path: Path) -> None:
     store = zarr.ZipStore(str(path), mode="r")
     try:
         root = zarr.open_group(store=store, mode="r")
-        ends = root["meta"]["episode_ends"][:]
+        ends = root["meta"][EPISODE_ENDS][:]
         for key, arr in root["data"].arrays():
             if arr.shape[0] != ends[-1]:
                 raise ExportError(f"data/{key} has {arr.shape[0]} steps, episode_ends {ends[-1]}")

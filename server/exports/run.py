@@ -150,6 +150,16 @@ def _move_into_place(new: Path, out: Path, partial: Path) -> None:
     fsync_dir(out.parent)
 
 
+def _write_failure(exc: OSError, out: Path) -> str:
+    """One line for a failed write (the partial folder is removed by the caller)."""
+    if exc.errno in (errno.ENOSPC, errno.EDQUOT):
+        return f"disk full while writing {out.name} in {out.parent}; nothing was kept"
+    if exc.errno == errno.EFBIG:
+        return (f"a file of {out.name} grew too large for {out.parent} (the file system's or "
+                "the process's file size limit); nothing was kept")  # fmt: skip
+    return f"writing {out.name} failed: {exc.strerror or exc}; nothing was kept"
+
+
 def export_sessions(
     session_dirs: list[Path],
     format_name: str,
@@ -189,9 +199,7 @@ def export_sessions(
         raise ExportError(f"the export extra is not installed ({exc}): pip install "
                           "'vitamin[export]'") from exc  # fmt: skip
     except OSError as exc:
-        if exc.errno == errno.ENOSPC:
-            raise ExportError(f"disk full while writing {out.name}; nothing was kept") from exc
-        raise ExportError(f"writing {out.name} failed: {exc}") from exc
+        raise ExportError(_write_failure(exc, out)) from exc
     finally:
         shutil.rmtree(partial, ignore_errors=True)
     progress(1.0, "done")

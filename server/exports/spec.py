@@ -26,7 +26,11 @@ class ExportOptions(BaseModel):
     tactile_size: tuple[Side, Side] = Field((224, 224), description="tactile images")
     compression_level: int = Field(99, ge=-1, le=100, description="JPEG XL level (UMI's)")
     jpegxl_effort: int | None = Field(
-        None, ge=1, le=9, description="JPEG XL effort (None: libjxl's default, as UMI writes)"
+        3,
+        ge=1,
+        le=9,
+        description="JPEG XL effort (3: 3x faster than libjxl's default, 7, "
+        "which UMI's script uses, at the same size; None: that default)",
     )
     mask_gripper: bool = Field(True, description="black out the gripper as UMI does")
     mask_mirror: bool = Field(False, description="black out the side mirrors (UMI --no_mirror)")
@@ -43,6 +47,10 @@ class ExportOptions(BaseModel):
         0.1, ge=0, le=60, description="pretrain: the future frame's offset"
     )
     task: str = Field("", max_length=500, description="task text (LeRobot); default: the session's")
+    # LeRobot's own defaults (lerobot.datasets.utils): files roll over past these sizes
+    data_files_size_in_mb: float = Field(100, gt=0, description="LeRobot: parquet file size")
+    video_files_size_in_mb: float = Field(200, gt=0, description="LeRobot: video file size")
+    chunks_size: int = Field(1000, ge=1, description="LeRobot: files per chunk folder")
 
 
 class ExportStats(BaseModel):

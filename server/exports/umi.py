@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from server.exports import keys
 from server.exports.images import episode_ends, write_images
 from server.exports.plan import ExportPlan
 from server.exports.spec import ExportFormat, ExportOptions, ExportStats, Progress
@@ -23,11 +24,11 @@ def lowdim_arrays(plan: ExportPlan) -> dict[str, np.ndarray]:
     start = np.concatenate([np.tile(e.demo_start_pose, (len(e), 1)) for e in plan.episodes])
     end = np.concatenate([np.tile(e.demo_end_pose, (len(e), 1)) for e in plan.episodes])
     return {
-        "robot0_eef_pos": pose[:, :3].astype(np.float32),
-        "robot0_eef_rot_axis_angle": pose[:, 3:].astype(np.float32),
-        "robot0_gripper_width": width[:, None].astype(np.float32),
-        "robot0_demo_start_pose": start.astype(np.float64),
-        "robot0_demo_end_pose": end.astype(np.float64),
+        keys.EEF_POS: pose[:, :3].astype(np.float32),
+        keys.EEF_ROT: pose[:, 3:].astype(np.float32),
+        keys.GRIPPER_WIDTH: width[:, None].astype(np.float32),
+        keys.DEMO_START_POSE: start.astype(np.float64),
+        keys.DEMO_END_POSE: end.astype(np.float64),
     }
 
 

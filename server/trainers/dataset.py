@@ -2,7 +2,7 @@
 
 Both are zarr (format 2) stores, usually a `dataset.zarr.zip` ZipStore, with `data/<key>`
 arrays of N frames and `meta/episode_ends`. The key names are the export's contract
-(docs/training.md); they are constants here so that the reader follows the writer.
+(docs/training.md), imported from `server.exports.keys`, which the writers use too.
 Images are JpegXl chunks of one frame under the codec id UMI registers
 (`imagecodecs_jpegxl`); `register_jpegxl` makes that id readable if nothing else did.
 """
@@ -15,22 +15,23 @@ from pathlib import Path
 
 import numpy as np
 
+# the export's key names, from the module the writers take them from (re-exported: ds.RGB)
+from server.exports.keys import (  # noqa: F401
+    DATASET_FILE,
+    DEMO_START_POSE,
+    EEF_POS,
+    EEF_ROT,
+    EPISODE_ENDS,
+    FUTURE_INDEX,
+    GRIPPER_WIDTH,
+    IMAGE_KEYS,
+    LEFT_TACTILE,
+    PRETRAIN_KEYS,
+    RGB,
+    RIGHT_TACTILE,
+    UMI_KEYS,
+)
 from server.trainers.plugin import DatasetRefused
-
-DATASET_FILE = "dataset.zarr.zip"
-EPISODE_ENDS = "episode_ends"
-RGB = "camera0_rgb"
-LEFT_TACTILE = "camera0_left_tactile"
-RIGHT_TACTILE = "camera0_right_tactile"
-EEF_POS = "robot0_eef_pos"
-EEF_ROT = "robot0_eef_rot_axis_angle"
-GRIPPER_WIDTH = "robot0_gripper_width"
-DEMO_START_POSE = "robot0_demo_start_pose"
-FUTURE_INDEX = "future_index"  # pre-training set: per step, the frame `offset` later
-
-IMAGE_KEYS = (RGB, LEFT_TACTILE, RIGHT_TACTILE)
-UMI_KEYS = (*IMAGE_KEYS, EEF_POS, EEF_ROT, GRIPPER_WIDTH)
-PRETRAIN_KEYS = (*IMAGE_KEYS, FUTURE_INDEX)
 
 
 def register_jpegxl() -> None:

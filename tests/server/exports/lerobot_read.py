@@ -1,5 +1,6 @@
 """Run by `.venv-lerobot/bin/python` (LeRobot 0.4.4): open a local dataset with LeRobot's own
-`LeRobotDataset`, offline, and print what it reads as JSON. Not a test module itself."""
+`LeRobotDataset`, offline, and print what it reads as JSON. Not a test module itself.
+With `--every-frame`: also every frame's (episode, frame index) and GoPro image mean."""
 
 import json
 import sys
@@ -7,6 +8,7 @@ import sys
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 root = sys.argv[1]
+every_frame = "--every-frame" in sys.argv[2:]
 ds = LeRobotDataset("local/vitamin", root=root, video_backend="pyav")
 fps = ds.fps
 windowed = LeRobotDataset(
@@ -17,9 +19,21 @@ windowed = LeRobotDataset(
 )
 last = ds[len(ds) - 1]
 w = windowed[10]
+every = []
+if every_frame:
+    for i in range(len(ds)):
+        item = ds[i]
+        every.append(
+            (
+                [int(item["episode_index"]), int(item["frame_index"])],
+                float(item["observation.images.gopro"].mean()),
+            )
+        )
 print(
     json.dumps(
         {
+            "every": [e[0] for e in every],
+            "gopro_means": [e[1] for e in every],
             "frames": len(ds),
             "episodes": ds.num_episodes,
             "fps": fps,

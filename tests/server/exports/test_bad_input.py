@@ -113,3 +113,75 @@ def test_kill_mid_export_leaves_nothing_at_out(private, tmp_path):
     assert list(out.parent.glob(f".{out.name}{PARTIAL}*"))  # the killed one's scratch
     _export(private, "pretrain", out)  # a later export removes it
     assert sorted(p.name for p in out.parent.iterdir()) == [out.name, f"{out.name}.provenance.json"]
+
+
+def _tree(root):
+    return sorted((p.relative_to(root).as_posix(), p.stat().st_size)
+                  for p in root.rglob("*") if p.is_file())  # fmt: skip
+
+
+def _export_cli(root, fmt, out, session_id):
+    return [sys.executable, "-m", "server.cli", "export", "--data", str(root), "--format", fmt,
+            "--workers", "1", "--out", str(out), session_id]  # fmt: skip
+
+
+def _one_line_reason(run, reason):
+    assert run.returncode == 1, run.stderr[-2000:]
+    lines = run.stderr.strip().splitlines()
+    assert len(lines) <= 2 and lines[0].startswith("error:"), run.stderr[-2000:]
+    assert reason in run.stderr and "nothing was kept" in run.stderr
+
+
+@pytest.mark.parametrize("fmt", ["pretrain", "lerobot"])
+def test_a_file_size_limit_mid_export_leaves_nothing(private, tmp_path, fmt):
+    """RLIMIT_FSIZE in the child (SIGXFSZ is ignored by Python, so writes fail with EFBIG,
+    as on a FAT32 disk): the spool fits, a dataset file does not."""
+    import resource
+
+    root = private.session_dir.parent.parent
+    out = root / "exports" / ("p.zarr.zip" if fmt == "pretrain" else "lr")
+    limit = {"pretrain": 1_000_000, "lerobot": 30_000}[fmt]  # lerobot: its parquet file
+    before = _tree(root)
+    run = subprocess.run(
+        _export_cli(root, fmt, out, private.session_id), capture_output=True, text=True,
+        timeout=120, preexec_fn=lambda: resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit)),
+    )  # fmt: skip
+    _one_line_reason(run, "too large")
+    assert not out.exists()
+    assert list(out.parent.iterdir()) == []  # no partial folder, no provenance
+    assert _tree(root) == before  # the sessions untouched
+
+
+def test_a_full_disk_mid_export_leaves_nothing(private, tmp_path):
+    """A real ENOSPC: a small tmpfs on the data root's exports/ in a private mount namespace
+    (root only; the mounts end with the child)."""
+    root = private.session_dir.parent.parent
+    exports = root / "exports"
+    exports.mkdir()
+    probe = subprocess.run(["unshare", "--mount", "sh", "-c",
+                            f"mount -t tmpfs -o size=64k tmpfs {exports}"],
+                           capture_output=True)  # fmt: skip
+    if probe.returncode != 0:
+        pytest.skip("no private mount namespace with tmpfs here (needs root and unshare)")
+    before = _tree(root)
+    commands = []
+    # pretrain: its tactile spool (0.4 MB) fits in 1 MB, its zip does not; lerobot: its
+    # spool, parquet and videos together (about 0.7 MB) do not fit in 0.4 MB
+    for fmt, name, size in (("pretrain", "p.zarr.zip", "1m"), ("lerobot", "lr", "400k")):
+        cli = " ".join(_export_cli(root, fmt, exports / name, private.session_id))
+        commands += [f"mount -t tmpfs -o size={size} tmpfs {exports}",
+                     f"{cli} 2>{tmp_path / fmt}.err; echo {fmt}=$?",
+                     f"echo {fmt}_left=$(ls -A {exports} | wc -l)",
+                     f"umount {exports}"]  # fmt: skip
+    script = "; ".join(commands)
+    run = subprocess.run(["unshare", "--mount", "sh", "-c", script], capture_output=True,
+                         text=True, timeout=240)  # fmt: skip
+    assert run.returncode == 0, run.stderr
+    for fmt in ("pretrain", "lerobot"):
+        assert f"{fmt}=1" in run.stdout
+        err = (tmp_path / f"{fmt}.err").read_text()
+        lines = err.strip().splitlines()
+        assert len(lines) <= 2 and lines[0].startswith("error:"), err[-2000:]
+        assert "disk full" in err and "nothing was kept" in err
+        assert f"{fmt}_left=0" in run.stdout  # nothing at --out, no partial folder
+    assert _tree(root) == before
