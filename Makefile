@@ -43,7 +43,8 @@ $(LEROBOT_VENV)/.installed:
 	touch $@
 
 test-export: $(STAMP) $(LEROBOT_VENV)/.installed
-	$(BIN)/python -m pytest -q tests/server/exports/test_lerobot_readback.py
+	$(BIN)/python -m pytest -q tests/server/exports/test_lerobot_readback.py \
+		tests/server/exports/test_lerobot_rollover.py
 
 demo: $(STAMP)
 	$(BIN)/python scripts/demo.py

@@ -5,8 +5,11 @@ session, against the limit measured in the same run, and peak memory at two leng
 
 The limit is the same frames of the same plan decoded and resized (GoPro frame through
 UMI's mask/crop/resize, both tactile JPEGs decoded and resized) in the same worker
-processes, with nothing encoded or written. Peak memory is the largest sum of the resident
-sizes of the exporting process and its workers, sampled every 20 ms.
+processes, with nothing encoded or written. Each figure is given per second of wall time
+and per CPU second (this process and its workers: what the shared machine's load does
+not move); `--profile` adds the milliseconds of one core per frame of each part. Peak
+memory is the largest sum of the resident sizes of the exporting process and its workers,
+sampled every 20 ms.
 """
 
 from __future__ import annotations
@@ -14,6 +17,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import os
+import resource
 import shutil
 import tempfile
 import threading
@@ -81,14 +85,24 @@ class PeakRss:
         self._thread.join()
 
 
-def limit_fps(session_dir: Path, options: ExportOptions, scratch: Path) -> float:
+def cpu_s() -> float:
+    """CPU seconds of this process and its reaped children (the pools' workers) so far."""
+    me = resource.getrusage(resource.RUSAGE_SELF)
+    kids = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime
+
+
+def limit_fps(session_dir: Path, options: ExportOptions, scratch: Path) -> dict:
+    """Frames per second, and per CPU second, of decode + resize with nothing written."""
     plan = plan_export([session_dir], get_format("pretrain"), "all", options)
     spool = spool_tactile(plan, scratch)
     blocks = [b for bs in plan_blocks(plan, spool, scratch, tactile_names(plan)) for b in bs]
-    t0 = time.perf_counter()
-    n = sum(o.count for o in render_blocks(blocks, settings_of(options), Sink("none"),
-                                           options.workers))  # fmt: skip
-    return n / (time.perf_counter() - t0)
+    with PeakRss():  # as in run_format: its sampling costs the same CPU here
+        c0, t0 = cpu_s(), time.perf_counter()
+        n = sum(o.count for o in render_blocks(blocks, settings_of(options), Sink("none"),
+                                               options.workers))  # fmt: skip
+        dt, dc = time.perf_counter() - t0, cpu_s() - c0
+    return {"fps": n / dt, "cpu_fps": n / dc}
 
 
 def stage_costs(session_dir: Path, options: ExportOptions, scratch: Path) -> dict[str, float]:
@@ -147,12 +161,13 @@ def stage_costs(session_dir: Path, options: ExportOptions, scratch: Path) -> dic
 
 def run_format(session_dir: Path, fmt: str, out: Path, options: ExportOptions) -> dict:
     with PeakRss() as rss:
-        t0 = time.perf_counter()
+        c0, t0 = cpu_s(), time.perf_counter()
         result = export_sessions([session_dir], fmt, out, episodes="all", force=True,
                                  options=options)  # fmt: skip
-        dt = time.perf_counter() - t0
+        dt, dc = time.perf_counter() - t0, cpu_s() - c0
     frames = result.provenance.stats.frames
-    return {"fps": frames / dt, "frames": frames, "mb": result.bytes / 1e6, "rss": rss.peak / 1e6}
+    return {"fps": frames / dt, "cpu_fps": frames / dc, "frames": frames,
+            "mb": result.bytes / 1e6, "rss": rss.peak / 1e6}  # fmt: skip
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -184,7 +199,9 @@ def main(argv: list[str] | None = None) -> None:
             scratch = tmp / f"scratch-{length:.0f}"
             scratch.mkdir()
             limit = limit_fps(session.session_dir, base, scratch)
-            print(f"  limit (decode + resize, nothing written): {limit:7.1f} frames/s")
+            print(f"  limit (decode + resize, nothing written): {limit['fps']:7.1f} frames/s, "
+                  f"{limit['cpu_fps']:6.1f} frames per CPU second; load average "
+                  f"{os.getloadavg()[0]:.1f}")  # fmt: skip
             if args.profile:
                 for part, ms in stage_costs(session.session_dir, base, scratch).items():
                     print(f"    {part:<48} {ms:6.2f} ms per GoPro frame")
@@ -192,9 +209,11 @@ def main(argv: list[str] | None = None) -> None:
                 label = fmt if fmt == "lerobot" else f"{fmt} (effort {options.jpegxl_effort or 7})"
                 target = tmp / f"{fmt}-{length:.0f}" / "dataset"
                 r = run_format(session.session_dir, fmt, target, options)
-                print(f"  {label:<17} {r['fps']:7.1f} frames/s = {r['fps'] / limit:4.2f} of the "
-                      f"limit; {r['frames']} frames, {r['mb']:6.1f} MB, peak RSS "
-                      f"{r['rss']:6.0f} MB")  # fmt: skip
+                print(f"  {label:<17} {r['fps']:7.1f} frames/s = {r['fps'] / limit['fps']:4.2f} "
+                      f"of the limit; per CPU second {r['cpu_fps']:6.1f} = "
+                      f"{r['cpu_fps'] / limit['cpu_fps']:4.2f}; {r['frames']} frames, "
+                      f"{r['mb']:6.1f} MB, peak RSS {r['rss']:6.0f} MB; load average "
+                      f"{os.getloadavg()[0]:.1f}")  # fmt: skip
                 shutil.rmtree(target.parent)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)

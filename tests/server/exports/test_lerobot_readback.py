@@ -15,9 +15,11 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[3]
 LEROBOT_PYTHON = REPO / ".venv-lerobot" / "bin" / "python"
+# the stamp `make test-export` writes once lerobot is installed (not a half-built venv)
+HAVE_LEROBOT = (REPO / ".venv-lerobot" / ".installed").exists()
 
 pytestmark = pytest.mark.skipif(
-    not LEROBOT_PYTHON.exists(), reason="no .venv-lerobot (make test-export builds it)"
+    not HAVE_LEROBOT, reason="no .venv-lerobot (make test-export builds it)"
 )
 
 

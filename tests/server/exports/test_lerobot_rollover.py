@@ -19,7 +19,7 @@ from server.exports.lerobot import CAMERA_KEYS, DATA_PATH, VIDEO_PATH
 from server.exports.run import export_sessions
 
 from .conftest import OPTIONS
-from .test_lerobot_readback import LEROBOT_PYTHON
+from .test_lerobot_readback import HAVE_LEROBOT, LEROBOT_PYTHON
 
 TINY = OPTIONS.model_copy(
     update={"data_files_size_in_mb": 0.005, "video_files_size_in_mb": 0.01, "chunks_size": 2}
@@ -86,7 +86,7 @@ def test_the_default_limits_keep_one_file(exports):
     assert [p.name for p in (root / "data").rglob("*.parquet")] == ["file-000.parquet"]
 
 
-@pytest.mark.skipif(not LEROBOT_PYTHON.exists(), reason="no .venv-lerobot (make test-export)")
+@pytest.mark.skipif(not HAVE_LEROBOT, reason="no .venv-lerobot (make test-export)")
 def test_lerobot_reads_every_frame_across_files(rolled):
     root, eps = rolled
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "HF_DATASETS_OFFLINE": "1",
