@@ -8,7 +8,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from server.exports.frames import ImageSettings, Sink, plan_blocks, render_blocks, spool_tactile
-from server.exports.keys import IMAGE_KEY_OF as IMAGE_KEYS
+from server.exports.keys import image_keys
 from server.exports.plan import TACTILE, ExportPlan
 from server.exports.spec import ExportOptions, Progress
 
@@ -40,13 +40,15 @@ def write_images(
     scratch: Path,
     options: ExportOptions,
     progress: Progress,
+    camera: int = 0,
 ) -> list[str]:
-    """Create the image arrays and fill every chunk; returns the keys written."""
+    """Create the image arrays of `camera` and fill every chunk; returns the keys written."""
+    keys = image_keys(camera)
     names = tactile_names(plan)
     level, effort = options.compression_level, options.jpegxl_effort
-    writer.image_array(IMAGE_KEYS["gopro"], options.image_size, level, effort)
+    writer.image_array(keys["gopro"], options.image_size, level, effort)
     for n in names:
-        writer.image_array(IMAGE_KEYS[n], options.tactile_size, level, effort)
+        writer.image_array(keys[n], options.tactile_size, level, effort)
     progress(0.0, "copying tactile frames")
     spool = spool_tactile(plan, scratch)
     blocks = [b for bs in plan_blocks(plan, spool, scratch, names) for b in bs]
@@ -54,10 +56,10 @@ def write_images(
     step, total = 0, plan.frames
     for out in render_blocks(blocks, settings_of(options), sink, options.workers):
         for i, chunk in enumerate(out.gopro):
-            writer.put_chunk(IMAGE_KEYS["gopro"], step + i, chunk)
+            writer.put_chunk(keys["gopro"], step + i, chunk)
         for n, chunks in out.tactile.items():
             for i, chunk in enumerate(chunks):
-                writer.put_chunk(IMAGE_KEYS[n], step + i, chunk)
+                writer.put_chunk(keys[n], step + i, chunk)
         step += out.count
         progress(step / total, f"{step} of {total} frames")
-    return [IMAGE_KEYS["gopro"], *(IMAGE_KEYS[n] for n in names)]
+    return [keys["gopro"], *(keys[n] for n in names)]

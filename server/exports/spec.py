@@ -51,6 +51,15 @@ class ExportOptions(BaseModel):
     data_files_size_in_mb: float = Field(100, gt=0, description="LeRobot: parquet file size")
     video_files_size_in_mb: float = Field(200, gt=0, description="LeRobot: video file size")
     chunks_size: int = Field(1000, ge=1, description="LeRobot: files per chunk folder")
+    bimanual: bool = Field(
+        False, description="umi: two grippers recorded at once -> robot0/robot1, camera0/camera1"
+    )
+    robot0: str | None = Field(
+        None,
+        max_length=96,
+        description="bimanual: the device (or session) id that is robot0 (default: UMI's "
+        "right-to-left rule, the right gripper is robot0)",
+    )
 
 
 class ExportStats(BaseModel):
