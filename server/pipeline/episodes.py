@@ -118,12 +118,13 @@ def _frames_table(
 ) -> dict[str, np.ndarray]:
     session = np.asarray(sync.session_ns(gopro_t))
     table = {"gopro_frame": frame_idx, "gopro_t_s": gopro_t, "session_ns": session.astype(np.int64)}
-    for name, times in streams.items():
+    middle = session + sync.gopro.exposure_s * 1e9 / 2  # the GoPro frames' mid-exposure
+    for name, times in streams.items():  # (their mid-exposure times: see run_episodes)
         if len(times) == 0:
             continue
-        k = nearest(times.astype(np.float64), session)
+        k = nearest(times.astype(np.float64), middle)
         table[f"{name}_index"] = k.astype(np.int64)
-        table[f"{name}_dt_ms"] = (times[k] - session) / 1e6
+        table[f"{name}_dt_ms"] = (times[k] - middle) / 1e6
     return table
 
 
@@ -185,8 +186,10 @@ def run_episodes(
     end_ns = max((int(t[-1]) for t in streams.values() if len(t)), default=0)
     records = []
     (derived / EPISODE_FRAMES_DIR).mkdir(parents=True, exist_ok=True)
+    # each stream's frames at the middle of their exposure (docs/contract.md, "Frame timestamps")
+    middles = {s.name: streams[s.name] + s.mid_exposure_offset_ns() for s in manifest.streams}
     for span in episode_spans(raw, manifest, end_ns):
-        record, table = build_episode(span, sync, gopro_times, chapters, streams)
+        record, table = build_episode(span, sync, gopro_times, chapters, middles)
         if table is not None:
             save_npz(derived / record.frames_file, **table)
         records.append(record)
@@ -203,6 +206,18 @@ def read_episodes(session_dir: Path) -> list[EpisodeRecord]:
     return TypeAdapter(list[EpisodeRecord]).validate_json(path.read_bytes())
 
 
+# Half a period is the farthest a stream's nearest frame can be with even timing, and a
+# dropped frame takes it up to a whole period: the quarter between absorbs timestamp jitter
+# (a 30 fps stream sampled by a 59.94 fps GoPro sits at half a period every few seconds).
+TACTILE_GAP_PERIODS = 0.75
+
+
+def tactile_gap(dt_ms: np.ndarray, period_ms: float) -> np.ndarray:
+    """Per GoPro frame: whether the stream's nearest frame (`<name>_dt_ms`) is too far away
+    to count as seen (more than `TACTILE_GAP_PERIODS` of the stream's period)."""
+    return np.abs(dt_ms) > TACTILE_GAP_PERIODS * period_ms
+
+
 # --- stage declaration -------------------------------------------------------------------
 
 
@@ -216,7 +231,7 @@ def _run(ctx: StageContext) -> str:
 
 STAGE = Stage(
     name="episodes",
-    version=1,
+    version=2,  # 2: streams matched mid-exposure to mid-exposure
     run=_run,
     inputs=session_inputs,
     outputs=(EPISODES_JSON, EPISODE_FRAMES_DIR),
