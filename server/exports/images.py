@@ -8,17 +8,12 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from server.exports.frames import ImageSettings, Sink, plan_blocks, render_blocks, spool_tactile
+from server.exports.keys import image_keys
 from server.exports.plan import TACTILE, ExportPlan
 from server.exports.spec import ExportOptions, Progress
 
 if TYPE_CHECKING:
     from server.exports.replay_buffer import ReplayBufferWriter
-
-
-def image_keys(camera: int = 0) -> dict[str, str]:
-    """The image keys of a camera (ViTaMIn-B's names for the fingers' tactile images)."""
-    return {"gopro": f"camera{camera}_rgb", "tactile_left": f"camera{camera}_left_tactile",
-            "tactile_right": f"camera{camera}_right_tactile"}  # fmt: skip
 
 
 def settings_of(options: ExportOptions) -> ImageSettings:

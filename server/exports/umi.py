@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from server.exports.images import episode_ends, write_images
+from server.exports.keys import robot_keys
 from server.exports.plan import ExportPlan
 from server.exports.spec import ExportFormat, ExportOptions, ExportStats, Progress
 
@@ -32,12 +33,12 @@ def lowdim_arrays(plan: ExportPlan) -> dict[str, np.ndarray]:
         width = np.concatenate([e.width for e in episodes])
         start = np.concatenate([np.tile(e.demo_start_pose, (len(e), 1)) for e in episodes])
         end = np.concatenate([np.tile(e.demo_end_pose, (len(e), 1)) for e in episodes])
-        r = f"robot{robot}"
-        out[f"{r}_eef_pos"] = pose[:, :3].astype(np.float32)
-        out[f"{r}_eef_rot_axis_angle"] = pose[:, 3:].astype(np.float32)
-        out[f"{r}_gripper_width"] = width[:, None].astype(np.float32)
-        out[f"{r}_demo_start_pose"] = start.astype(np.float64)
-        out[f"{r}_demo_end_pose"] = end.astype(np.float64)
+        k = robot_keys(robot)
+        out[k["eef_pos"]] = pose[:, :3].astype(np.float32)
+        out[k["eef_rot"]] = pose[:, 3:].astype(np.float32)
+        out[k["gripper_width"]] = width[:, None].astype(np.float32)
+        out[k["demo_start_pose"]] = start.astype(np.float64)
+        out[k["demo_end_pose"]] = end.astype(np.float64)
     return out
 
 
