@@ -8,6 +8,8 @@ from pathlib import Path
 
 from pydantic import BaseModel, ValidationError
 
+from shared.processes import pid_alive
+
 STALE_AFTER_S = 10.0
 
 
@@ -43,16 +45,6 @@ def write_status(path: Path, status: RecorderStatus) -> None:
     os.replace(tmp, path)
 
 
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
 def read_status(path: Path) -> RecorderStatus | None:
     """The last status written; `running` is false when the writer is gone or silent."""
     try:
@@ -60,5 +52,5 @@ def read_status(path: Path) -> RecorderStatus | None:
     except (OSError, ValidationError):
         return None
     age = (datetime.now(UTC) - status.updated_at).total_seconds()
-    status.running = _alive(status.pid) and age < STALE_AFTER_S
+    status.running = pid_alive(status.pid) and age < STALE_AFTER_S
     return status

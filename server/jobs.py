@@ -24,7 +24,6 @@ import importlib
 import json
 import logging
 import multiprocessing
-import os
 import socket
 import threading
 import traceback
@@ -51,6 +50,7 @@ from server.catalog import (
 )
 from server.pipeline.stage import Progress
 from server.storage import DataRoot
+from shared.processes import process_name
 
 log = logging.getLogger(__name__)
 
@@ -72,11 +72,6 @@ class JobCancelled(BaseException):  # noqa: N818 (a signal, like KeyboardInterru
 
     A BaseException, as KeyboardInterrupt is: a job's `except Exception` does not turn it
     into a failure, and its `finally` blocks run (an export removes its partial folder)."""
-
-
-def worker_id() -> str:
-    """How `jobs.worker` names the process running a job: "host:pid"."""
-    return f"{socket.gethostname()}:{os.getpid()}"
 
 
 @dataclass(frozen=True)
@@ -307,7 +302,7 @@ def work_on_job(job_id: int, db_url: str, data_root: str, lease_s: float, kinds:
         job = db.get(Job, job_id)
         kind, session_id, state = job.kind, job.session_id, job.state
         params = json.loads(job.params_json) if job.params_json else {}
-        job.worker = worker_id()
+        job.worker = process_name()
     if state == JobState.CANCELLING:  # cancelled between its claim and its start
         _finish(catalog, job_id, JobState.CANCELLED, "cancelled before it started", None)
         return

@@ -15,9 +15,7 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import re
-import socket
 import threading
 from collections import defaultdict
 from datetime import datetime
@@ -43,11 +41,12 @@ from server.catalog import (
     now,
 )
 from server.errors import ChecksumMismatch, Conflict, Forbidden, NotFound, Unprocessable
-from server.jobs import JobQueue, queue_followers, worker_id
+from server.jobs import JobQueue, queue_followers
 from server.security import Principal
 from server.storage import DataRoot, move_into_place
 from shared.manifest import SessionManifest, is_segment_name, write_manifest
 from shared.mcapio import is_complete
+from shared.processes import gone_from_this_host, process_name
 
 log = logging.getLogger(__name__)
 
@@ -456,7 +455,7 @@ def _claim_gopro_name(
                         expected_sha256=sha256,
                         state=FileState.CHECKING,
                         check_until=now() + CHECK_LEASE_S,
-                        checked_by=worker_id(),
+                        checked_by=process_name(),
                     )
                 )
                 return None
@@ -490,18 +489,7 @@ def _abandoned(f: FileRow, t: float) -> bool:
     leases), or the process that made it, on this host, is gone."""
     if f.check_until is None or f.check_until < t:
         return True
-    host, _, pid = (f.checked_by or "").rpartition(":")
-    return host == socket.gethostname() and pid.isdigit() and not _pid_alive(int(pid))
-
-
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
+    return gone_from_this_host(f.checked_by or "")
 
 
 def release_unfinished_checks(catalog: Catalog) -> int:

@@ -26,6 +26,7 @@ from server.exports.spec import EpisodeChoice, ExportOptions, ExportStats, Progr
 from server.pipeline import derived
 from server.storage import fsync_dir
 from shared.manifest import write_atomic
+from shared.processes import pid_alive
 
 PARTIAL = ".partial-"
 
@@ -78,20 +79,10 @@ def provenance_path(out: Path) -> Path:
     return out.parent / f"{out.name}.provenance.json"
 
 
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
 def remove_stale_partials(out: Path) -> None:
     for p in out.parent.glob(f".{out.name}{PARTIAL}*"):
         pid = p.name.rsplit(PARTIAL, 1)[-1]
-        if pid.isdigit() and not _pid_alive(int(pid)):
+        if pid.isdigit() and not pid_alive(int(pid)):
             shutil.rmtree(p, ignore_errors=True)
 
 
