@@ -269,21 +269,8 @@ def _mean_right_projection(pos: np.ndarray, rot: np.ndarray, other_pos: np.ndarr
     return float(np.mean(np.sum(right * (other_pos - pos), axis=1)))
 
 
-def _take(e: ExportEpisode, rows: np.ndarray) -> ExportEpisode:
-    return ExportEpisode(
-        session=e.session,
-        source_index=e.source_index,
-        frames=e.frames[rows],
-        t_s=e.t_s[rows],
-        tactile_index={n: v[rows] for n, v in e.tactile_index.items()},
-        tactile_dt_ms={n: v[rows] for n, v in e.tactile_dt_ms.items()},
-        tactile_gaps=0,
-        width=None if e.width is None else e.width[rows],
-    )
-
-
 def _build(p: Pair, rows, pick, options: ExportOptions, dropped, name) -> list[ExportEpisode]:
-    arms = (_take(p.ref.whole, rows), _take(p.other.whole, pick))
+    arms = (p.ref.whole.take(rows), p.other.whole.take(pick))
     tracked = p.ref.tracked[rows] & p.other.tracked[pick]
     if not tracked.any():
         dropped.append(f"{name}: no frame with both grippers tracked")

@@ -12,7 +12,7 @@ Two grippers recorded at once (`ExportOptions.bimanual`) are paired in
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -83,6 +83,20 @@ class ExportEpisode:
 
     def __len__(self) -> int:
         return len(self.frames)
+
+    def take(self, rows: slice | np.ndarray) -> ExportEpisode:
+        """These rows' frames, times, tactile matches and widths (no poses: they are cut
+        and computed after)."""
+        return ExportEpisode(
+            session=self.session,
+            source_index=self.source_index,
+            frames=self.frames[rows],
+            t_s=self.t_s[rows],
+            tactile_index={n: v[rows] for n, v in self.tactile_index.items()},
+            tactile_dt_ms={n: v[rows] for n, v in self.tactile_dt_ms.items()},
+            tactile_gaps=0,
+            width=None if self.width is None else self.width[rows],
+        )
 
 
 @dataclass
@@ -292,16 +306,10 @@ def _cut(s, index, table, options, dropped) -> list[ExportEpisode]:
 def slice_episode(
     e: ExportEpisode, run: slice, pose, first: int, last: int, gaps: int
 ) -> ExportEpisode:
-    return ExportEpisode(
-        session=e.session,
-        source_index=e.source_index,
-        frames=e.frames[run],
-        t_s=e.t_s[run],
-        tactile_index={n: v[run] for n, v in e.tactile_index.items()},
-        tactile_dt_ms={n: v[run] for n, v in e.tactile_dt_ms.items()},
+    return replace(
+        e.take(run),
         tactile_gaps=gaps,
         tcp_pose=pose[run],
-        width=None if e.width is None else e.width[run],
         demo_start_pose=pose[first],
         demo_end_pose=pose[last],
     )
