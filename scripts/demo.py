@@ -41,8 +41,8 @@ from server.pipeline.derived import (  # noqa: E402
 )
 from server.pipeline.process import process_session, render_summary_text  # noqa: E402
 from server.pipeline.slam.summary import SlamSummary  # noqa: E402
-from server.pipeline.slam.trajectory import read_umi_csv  # noqa: E402
 from server.pipeline.slam.vocab import build_vocabulary  # noqa: E402
+from server.pipeline.trajectory import read_trajectory  # noqa: E402
 from shared.clock import ns_from_datetime  # noqa: E402
 from synth.gopro_session import (  # noqa: E402
     GoproClock,
@@ -321,7 +321,7 @@ def compare_trajectory(
     if not path.exists():
         console.print("  slam: no trajectory (see the stages above)")
         return
-    traj = read_umi_csv(path)
+    traj = read_trajectory(path)
     summary = SlamSummary.model_validate_json((derived / SLAM_JSON).read_bytes())
     start_ns = ns_from_datetime(session.manifest.started_at)
     session_s = (truth.offset_ns - start_ns) / 1e9 + truth.scale * traj.t_s

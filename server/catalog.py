@@ -130,6 +130,11 @@ class Upload(Base):
     updated_at: Mapped[float] = mapped_column(Float, default=now, onupdate=now)
 
 
+# Job ids are INTEGER: 64-bit in SQLite, 32-bit in PostgreSQL. Ids from outside are checked
+# against this, so a larger one is "no such job", not a database error.
+JOB_ID_MAX = 2**31 - 1
+
+
 class Job(Base):
     __tablename__ = "jobs"
     id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)

@@ -8,7 +8,7 @@ from fastapi import APIRouter, Depends, Path, Request
 from pydantic import BaseModel
 from sqlalchemy import select
 
-from server.catalog import Job
+from server.catalog import JOB_ID_MAX, Job
 from server.context import ServerContext, get_context
 from server.errors import Conflict, NotFound, TooLarge
 from server.jobs import JobFinished, UnknownJob
@@ -27,7 +27,6 @@ from server.sessions import (
 from shared.manifest import SessionId, SessionManifest
 
 router = APIRouter(prefix="/api/v1", tags=["sessions"])
-INT64_MAX = 2**63 - 1  # the catalog's integer range
 
 
 class WhoAmI(BaseModel):
@@ -111,7 +110,7 @@ def queue_job(
 
 @router.get("/jobs/{job_id}", response_model=JobView)
 def job(
-    job_id: int = Path(..., ge=1, le=INT64_MAX),
+    job_id: int = Path(..., ge=1, le=JOB_ID_MAX),
     principal: Principal = Depends(authenticate),
     ctx: ServerContext = Depends(get_context),
 ) -> JobView:
@@ -128,7 +127,7 @@ def job(
 
 @router.post("/jobs/{job_id}/cancel", response_model=JobView, status_code=202)
 def cancel_job(
-    job_id: int = Path(..., ge=1, le=INT64_MAX),
+    job_id: int = Path(..., ge=1, le=JOB_ID_MAX),
     principal: Principal = Depends(authenticate),
     ctx: ServerContext = Depends(get_context),
 ) -> JobView:

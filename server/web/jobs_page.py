@@ -5,6 +5,7 @@ from __future__ import annotations
 from fastapi import APIRouter, Depends, Form, Path, Request
 from fastapi.responses import RedirectResponse, Response
 
+from server.catalog import JOB_ID_MAX
 from server.context import ServerContext, get_context
 from server.jobs import JobFinished, UnknownJob
 from server.web.pages import _render, _sign_in_redirect, _user
@@ -16,7 +17,7 @@ ACTIVE = ("queued", "running")  # the states a Cancel button is shown for
 @router.post("/jobs/{job_id}/cancel")
 def cancel_form(
     request: Request,
-    job_id: int = Path(..., ge=1, le=2**63 - 1),
+    job_id: int = Path(..., ge=1, le=JOB_ID_MAX),
     back: str = Form("/"),
     ctx: ServerContext = Depends(get_context),
 ) -> Response:

@@ -15,25 +15,19 @@ from server.catalog import Catalog
 from server.cli import app
 from server.config import ServerSettings
 from server.jobs import enqueue
-from synth.live import live_server
+
+from .conftest import CATALOGS, server_on
 
 GRACE_S = 2  # a cancelled job that does not report is killed after this
 
 
-@pytest.fixture(scope="module", params=["sqlite", "postgresql"])
+@pytest.fixture(scope="module", params=CATALOGS)
 def srv(request, tmp_path_factory):
     """The server with the gate kinds, on an SQLite catalog and on a PostgreSQL one."""
     env = {"VITAMIN_JOB_WORKERS": "1", "VITAMIN_JOB_CANCEL_GRACE_S": str(GRACE_S)}
-    mp = pytest.MonkeyPatch()
-    if request.param == "postgresql":
-        env["VITAMIN_DATABASE_URL"] = request.getfixturevalue("postgres").new_database()
-        mp.setenv("VITAMIN_DATABASE_URL", env["VITAMIN_DATABASE_URL"])  # for the CLI, tokens
-    try:
-        live = live_server(tmp_path_factory.mktemp("cancel"), env=env, module="synth.job_gates")
+    tmp = tmp_path_factory.mktemp("cancel")
+    with server_on(request.param, tmp, request, env=env, module="synth.job_gates") as live:
         yield live
-        live.proc.stop()
-    finally:
-        mp.undo()
 
 
 def queue(live, kind: str, **params) -> int:
@@ -81,6 +75,9 @@ def test_queued_and_running_jobs_are_cancelled(srv):
         again = c.post(f"/api/v1/jobs/{waiting}/cancel")
         assert again.status_code == 409 and "already ended: cancelled" in again.json()["detail"]
         assert c.post("/api/v1/jobs/999999/cancel").status_code == 404
+        # past PostgreSQL's INTEGER: a 422 on both catalogs, never a database error
+        assert c.get(f"/api/v1/jobs/{2**31 - 1}").status_code == 404
+        assert c.get(f"/api/v1/jobs/{2**31}").status_code == 422
         with srv.client(srv.device_token) as device:
             assert device.post(f"/api/v1/jobs/{running}/cancel").status_code == 403
 

@@ -1,4 +1,5 @@
-"""Schemathesis against the OpenAPI schema of a live server: no input gives a 5xx."""
+"""Schemathesis against the OpenAPI schema of a live server, on SQLite and on PostgreSQL:
+no input gives a 5xx."""
 
 from __future__ import annotations
 
@@ -12,7 +13,8 @@ EXAMPLES_PER_OPERATION = 8
 schemathesis.serializer.alias("application/offset+octet-stream", "application/octet-stream")
 
 
-def test_no_server_errors(server):
+def test_no_server_errors(server_any_catalog):
+    server = server_any_catalog
     schema = schemathesis.openapi.from_url(f"{server.url}/openapi.json")
     operations = [result.ok() for result in schema.get_all_operations()]
     assert len(operations) >= 10
