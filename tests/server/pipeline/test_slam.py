@@ -154,8 +154,11 @@ def test_mono_inertial_tracks_with_the_imus_metric_scale(inertial_run):
     # to the truth finds little scale to fix (15 s in the benchmark: 1.06); without the
     # inertial initialisation it would be ~0.15 (a mono-inertial map starts at 4 units of
     # median depth, the scene's is ~0.6 m).
-    assert abs(scale - 1) < 0.2, f"scale {scale:.3f}, ATE {rmse:.3f} m over {path:.2f} m"
-    assert rmse < 0.02 * path, f"ATE {rmse:.3f} m over {path:.2f} m (scale {scale:.3f})"
+    # ORB-SLAM3's threads make each run differ: scale 0.91-1.02 and ATE 1.0-2.3 % of the
+    # path were seen on this 6 s clip, so the bounds leave room and still tell a metric,
+    # tracked run (scale near 1, the path followed) from one without inertial scale.
+    assert abs(scale - 1) < 0.3, f"scale {scale:.3f}, ATE {rmse:.3f} m over {path:.2f} m"
+    assert rmse < 0.05 * path, f"ATE {rmse:.3f} m over {path:.2f} m (scale {scale:.3f})"
 
 
 @needs_orbslam3
