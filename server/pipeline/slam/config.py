@@ -27,10 +27,11 @@ class SlamConfigError(ValueError):
 class SlamConfig(BaseModel):
     settings: SlamSettings = SlamSettings()
     frame_step: int = Field(
-        2,
+        1,
         ge=1,
-        description="hand ORB-SLAM3 every n-th frame (1: all, as UMI); the poses of the frames "
-        "between are interpolated (docs/slam.md: half the CPU time, the same ATE at 59.94 fps)",
+        description="hand ORB-SLAM3 every n-th frame (1: all, as UMI); with 2 the poses of the "
+        "frames between are interpolated: half the CPU time, but less stable accuracy on short "
+        "clips and after a relocalisation (docs/slam.md)",
     )
     sync_margin_s: float = Field(0.3, description="also skip this long around sync phases")
     mask_mirror: bool = True
