@@ -24,7 +24,6 @@ import importlib
 import json
 import logging
 import multiprocessing
-import socket
 import threading
 import traceback
 from collections.abc import Callable, Mapping
@@ -50,7 +49,7 @@ from server.catalog import (
 )
 from server.pipeline.stage import Progress
 from server.storage import DataRoot
-from shared.processes import process_name
+from shared.processes import local_pid, process_name
 
 log = logging.getLogger(__name__)
 
@@ -553,11 +552,11 @@ class EmbeddedExecutor:
         processes are queued again without counting an attempt. Done here, not left to the
         pool's own breakage handling, so the order is known: every process of the pool is
         gone before its jobs are settled and queued again."""
-        host, _, pid = (worker or "").rpartition(":")
+        pid = local_pid(worker or "")
         with self._lock:
             pool = self._pool
             procs = dict(getattr(pool, "_processes", None) or {})
-            if host != socket.gethostname() or not pid.isdigit() or int(pid) not in procs:
+            if pid not in procs:
                 return
             self._pool = None  # the next submit starts a new one
             others = [j for j in self._inflight if j != job_id]
@@ -565,7 +564,7 @@ class EmbeddedExecutor:
                 self._inflight.pop(j, None)  # their futures' ends are handled here
         log.info("job %d: killing its worker %s (cancelled, no progress report)", job_id, pid)
         for proc_pid, proc in procs.items():
-            if proc_pid == int(pid):
+            if proc_pid == pid:
                 proc.kill()
             else:
                 proc.terminate()

@@ -23,8 +23,14 @@ def pid_alive(pid: int) -> bool:
     return True
 
 
+def local_pid(name: str) -> int | None:
+    """The pid of a "host:pid" name of this host; None for another host's, or not a name."""
+    host, _, pid = name.rpartition(":")
+    return int(pid) if host == socket.gethostname() and pid.isdigit() else None
+
+
 def gone_from_this_host(name: str) -> bool:
     """Whether "host:pid" names a process of this host that no longer runs (a process of
     another host, or a name that is not one, cannot be known to be gone)."""
-    host, _, pid = name.rpartition(":")
-    return host == socket.gethostname() and pid.isdigit() and not pid_alive(int(pid))
+    pid = local_pid(name)
+    return pid is not None and not pid_alive(pid)
