@@ -297,9 +297,12 @@ def write_slam_clip(
     return SlamClip(Path(session_dir), times, poses, is_blank, path.room)
 
 
-def write_slam_config(session_dir: Path, intrinsics: dict, size: tuple[int, int]) -> None:
+def write_slam_config(
+    session_dir: Path, intrinsics: dict, size: tuple[int, int], **slam_yaml: object
+) -> None:
     """A session's gripper config (UMI's files, with the table tag) and `raw/slam/slam.yaml`
-    asking SLAM to run at `size` (the clips of the tests are already that small)."""
+    asking SLAM to run at `size` (the clips of the tests are already that small), with any
+    other `SlamConfig` fields given."""
     import json
 
     import yaml
@@ -314,7 +317,7 @@ def write_slam_config(session_dir: Path, intrinsics: dict, size: tuple[int, int]
     (raw / "gripper" / "gopro_intrinsics.json").write_text(json.dumps(intrinsics))
     (raw / "slam").mkdir(parents=True, exist_ok=True)
     (raw / "slam" / "slam.yaml").write_text(
-        yaml.safe_dump({"settings": {"width": size[0], "height": size[1]}})
+        yaml.safe_dump({"settings": {"width": size[0], "height": size[1]}} | slam_yaml)
     )
 
 

@@ -54,6 +54,20 @@ class SlamConfig(BaseModel):
         description="have ORB-SLAM3 write its atlas (map_atlas.osa) at shutdown; nothing in "
         "the pipeline reads it, and ORB-SLAM3 often dies with SIGSEGV writing it",
     )
+    attempts: int = Field(
+        2,
+        ge=1,
+        description="ORB-SLAM3 runs at most: its threads make runs differ, and now and then one "
+        "goes wrong; another run is made while the last disagrees with the table tag by more "
+        "than `rerun_above_tag_rms_m`, and the run that agrees best is kept",
+    )
+    rerun_above_tag_rms_m: float | None = Field(
+        0.03,
+        ge=0,
+        description="RMS distance (m) between the camera positions of SLAM and of the table "
+        "tag's sightings above which SLAM runs again (good runs: 0.5-1.5 cm on the tests' "
+        "clips); None: never; no rerun when the tag was not seen",
+    )
     timeout_s: float = 3600.0
 
 

@@ -15,6 +15,7 @@ import json
 import shutil
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -49,7 +50,7 @@ from server.pipeline.slam.config import (
 from server.pipeline.slam.imu import imu_problem, imu_rate, load_imu
 from server.pipeline.slam.runner import run_child
 from server.pipeline.slam.settings import camera_to_body, write_settings
-from server.pipeline.slam.summary import EpisodeSlam, ScaleSource, SlamSummary
+from server.pipeline.slam.summary import EpisodeSlam, ScaleSource, SlamAttempt, SlamSummary
 from server.pipeline.slam.tag import fit_tag_frame
 from server.pipeline.slam.trajectory import (
     STATE_OK,
@@ -225,33 +226,113 @@ def _run_orbslam3(ctx, chapters, times, episodes, t0):
         tag_dictionary=gripper.dictionary,
         tag_every=cfg.tag_every,
     )
-    t_track = time.monotonic()
-    maps, crash = run_child(job, work, ctx.progress, cfg.timeout_s)
-    if crash:
-        notes.append(crash)
-    tracking_s = time.monotonic() - t_track  # with the child's start and vocabulary load
-    traj, result = _assemble(work, times, imu is not None, cfg)
-    traj, scale_source, world, tag = _world_frame(traj, result, imu is not None, notes)
+    run, attempts = _best_run(ctx, job, work, times, imu is not None, cfg)
+    notes += run.notes
+    traj, result = run.traj, run.result
     summary = _summarise(
         traj, episodes, "orbslam3", "mono-inertial" if imu is not None else "mono", str(vocab),
-        scale_source, world, t0, notes,
+        run.scale_source, run.world, t0, notes,
     )  # fmt: skip
     summary.resolution = (cfg.settings.width, cfg.settings.height)
     summary.fed_frames = len(fed)
-    summary.maps = maps
+    summary.maps = run.maps
     summary.map_resets = _map_resets(result["state"])
-    loop_s = float(result.get("loop_s", tracking_s))
+    summary.attempts = attempts
+    loop_s = float(result.get("loop_s", run.seconds))
     summary.tracking_fps = len(fed) / loop_s if loop_s > 0 else None
     if "timing" in result:
         t = json.loads(str(result["timing"]))
         summary.timing = {f"{k}_wall_s": v for k, v in t["wall"].items()}
         summary.timing |= {f"{k}_cpu_s": v for k, v in t["cpu"].items()}
         summary.timing |= {"process_cpu_s": t["process_cpu"], "loop_s": t["loop"]}
-    summary.tag_sightings, summary.tag_rms_m, summary.tag_scale = tag
-    if (work / f"{ATLAS_NAME}.osa").exists():
-        (work / f"{ATLAS_NAME}.osa").replace(ctx.derived / SLAM_ATLAS)
+    summary.tag_sightings, summary.tag_rms_m, summary.tag_scale = run.tag
+    if (run.work / f"{ATLAS_NAME}.osa").exists():
+        (run.work / f"{ATLAS_NAME}.osa").replace(ctx.derived / SLAM_ATLAS)
     shutil.rmtree(work, ignore_errors=True)
     return summary, traj
+
+
+@dataclass
+class _Run:
+    """One ORB-SLAM3 pass, assembled and moved into the tag's frame."""
+
+    work: Path
+    traj: Trajectory
+    result: dict
+    maps: int
+    scale_source: ScaleSource
+    world: str
+    tag: tuple[int, float | None, float | None]  # sightings, RMS (m), scale
+    notes: list[str]
+    seconds: float  # with the child's start and vocabulary load
+
+    @property
+    def tag_rms_m(self) -> float | None:
+        return self.tag[1]
+
+
+def _best_run(ctx, job: ChildJob, work: Path, times, inertial: bool, cfg: SlamConfig):
+    """ORB-SLAM3 run until a run agrees with the table tag (at most `cfg.attempts` runs), and
+    the one that agrees best; a crash of the first run refuses the stage, of a later one
+    ends the reruns."""
+    runs: list[tuple[_Run, SlamAttempt]] = []
+    attempts: list[SlamAttempt] = []
+    for k in range(1, cfg.attempts + 1):
+        t0 = time.monotonic()
+        try:
+            run = _one_run(ctx, job, work / f"run{k}", times, inertial, cfg, k)
+        except StageRefused as exc:
+            if not runs:
+                raise
+            failed = SlamAttempt(tracked=0, maps=0, tag_rms_m=None, seconds=0, note=str(exc))
+            failed.seconds = time.monotonic() - t0
+            attempts.append(failed)
+            break
+        attempt = SlamAttempt(
+            tracked=int(run.traj.tracked.sum()),
+            maps=run.maps,
+            tag_rms_m=run.tag_rms_m,
+            seconds=run.seconds,
+            note="; ".join(run.notes) or None,
+        )
+        runs.append((run, attempt))
+        attempts.append(attempt)
+        if not _disagrees_with_tag(run, cfg):
+            break
+    best = min(range(len(runs)), key=lambda i: _tag_disagreement(runs[i][0]))
+    run, attempt = runs[best]
+    attempt.kept = True
+    if len(attempts) > 1:
+        rms = ", ".join(_cm(a.tag_rms_m) for a in attempts)
+        run.notes.append(
+            f"ORB-SLAM3 ran {len(attempts)} times (table-tag RMS per run: {rms}; rerun above "
+            f"{_cm(cfg.rerun_above_tag_rms_m)}): kept run {attempts.index(attempt) + 1}"
+        )
+    return run, attempts
+
+
+def _one_run(ctx, job: ChildJob, work: Path, times, inertial: bool, cfg: SlamConfig, k: int):
+    t0 = time.monotonic()
+    label = "" if k == 1 else f" (run {k}: the last disagreed with the table tag)"
+    maps, crash = run_child(job, work, lambda f, m: ctx.progress(f, m + label), cfg.timeout_s)
+    notes = [crash] if crash else []
+    traj, result = _assemble(work, times, inertial, cfg)
+    traj, scale_source, world, tag = _world_frame(traj, result, inertial, notes)
+    seconds = time.monotonic() - t0
+    return _Run(work, traj, result, maps, scale_source, world, tag, notes, seconds)
+
+
+def _tag_disagreement(run: _Run) -> tuple[bool, float]:
+    return run.tag_rms_m is None, run.tag_rms_m or 0.0
+
+
+def _disagrees_with_tag(run: _Run, cfg: SlamConfig) -> bool:
+    limit = cfg.rerun_above_tag_rms_m
+    return limit is not None and run.tag_rms_m is not None and run.tag_rms_m > limit
+
+
+def _cm(metres: float | None) -> str:
+    return "no tag" if metres is None else f"{100 * metres:.1f} cm"
 
 
 def _settings_file(ctx, cfg: SlamConfig, intrinsics: dict, imu, work: Path) -> Path:

@@ -17,6 +17,17 @@ class EpisodeSlam(BaseModel):
     scale_source: ScaleSource
 
 
+class SlamAttempt(BaseModel):
+    """One ORB-SLAM3 run of the stage (the stage runs again when a run disagrees with the tag)."""
+
+    tracked: int
+    maps: int
+    tag_rms_m: float | None
+    seconds: float
+    kept: bool = False
+    note: str | None = Field(None, description="how the run ended when not normally")
+
+
 class SlamSummary(BaseModel):
     format: str = "vitamin.slam/1"
     source: Literal["orbslam3", "user"]
@@ -42,6 +53,9 @@ class SlamSummary(BaseModel):
         default_factory=dict,
         description="seconds per phase of the tracking loop: wall and thread CPU of decode, "
         "paint, tag, track, wait (for a frame), and the child's whole CPU time",
+    )
+    attempts: list[SlamAttempt] = Field(
+        default_factory=list, description="every ORB-SLAM3 run, in order (one is kept)"
     )
     episodes: list[EpisodeSlam] = Field(default_factory=list)
     notes: list[str] = Field(default_factory=list)

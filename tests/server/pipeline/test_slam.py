@@ -93,10 +93,11 @@ def inertial_run(tmp_path_factory, vocabulary):
     """6 s at 480x360 along a quicker path (the IMU must see accelerations for ORB-SLAM3 to
     find the scale; its first inertial estimate comes after 2 s, a refined one after 5 s)
     with what an IMU at UMI's camera-IMU transform measures; no blank stretch (a loss
-    before the inertial initialisation has finished resets the map); SLAM run once."""
+    before the inertial initialisation has finished resets the map). A rerun threshold of
+    0 makes the stage run ORB-SLAM3 twice and keep the run closer to the tag."""
     size = (480, 360)
     session = tmp_path_factory.mktemp("slam_imu") / "sessions" / "imu"
-    write_slam_config(session, SYNTHETIC_INTRINSICS, size)
+    write_slam_config(session, SYNTHETIC_INTRINSICS, size, rerun_above_tag_rms_m=0.0)
     path = ScenePath(period_s=4.0)
     clip = write_slam_clip(session, fisheye_for(SYNTHETIC_INTRINSICS, size), 360, path=path)
     write_imu(session, path, clip.times[-1] + 0.1, camera_to_body(SlamSettings()))
@@ -111,6 +112,8 @@ def test_tracks_a_rendered_clip_with_small_error(tracked_run):
     assert len(traj) == 300 and list(traj.frame_idx) == list(range(300))
     s = _summary(session)
     assert s.mode == "mono" and s.source == "orbslam3" and "mono" in detail
+    # a second ORB-SLAM3 run only when the first disagreed with the tag by more than 3 cm
+    assert len(s.attempts) == 1 or s.attempts[0].tag_rms_m > 0.03, s.attempts
     ep0 = s.episodes[0]
     assert ep0.frames == 136 and ep0.tracked >= 0.95 * ep0.frames, ep0
     truth = clip.tag_frame_truth()
@@ -176,6 +179,18 @@ def test_mono_inertial_tracks_with_the_imus_metric_scale(inertial_run):
     # tracked run (scale near 1, the path followed) from one without inertial scale.
     assert abs(scale - 1) < 0.3, f"scale {scale:.3f}, ATE {rmse:.3f} m over {path:.2f} m"
     assert rmse < 0.05 * path, f"ATE {rmse:.3f} m over {path:.2f} m (scale {scale:.3f})"
+
+
+@needs_orbslam3
+def test_a_run_that_disagrees_with_the_tag_is_run_again_and_the_closer_run_kept(inertial_run):
+    session, _, _ = inertial_run
+    s = _summary(session)
+    assert len(s.attempts) == 2, s.attempts  # threshold 0: every run disagrees
+    assert [a.kept for a in s.attempts].count(True) == 1
+    kept = next(a for a in s.attempts if a.kept)
+    assert kept.tag_rms_m == min(a.tag_rms_m for a in s.attempts) == s.tag_rms_m
+    assert kept.tracked == s.tracked and all(a.tracked > 0 for a in s.attempts)
+    assert any("ran 2 times" in n for n in s.notes), s.notes
 
 
 @needs_orbslam3
