@@ -44,11 +44,6 @@ class SlamConfig(BaseModel):
     inertial: bool = Field(True, description="use the GoPro IMU when it is sane")
     imu_max_gap_s: float = 0.05
     imu_rate_hz: tuple[float, float] = (100.0, 2000.0)
-    cam_to_tcp_m: tuple[float, float, float] = Field(
-        (0.0, 0.086, 0.21965),
-        description="TCP in camera axes: UMI's cam_to_center_height 0.086 m, tip offset "
-        "0.01465 m (GoPro mount) + 0.205 m (TCP offset)",
-    )
     save_atlas: bool = Field(
         False,
         description="have ORB-SLAM3 write its atlas (map_atlas.osa) at shutdown; nothing in "
