@@ -29,7 +29,7 @@ import yaml
 from server.pipeline.derived import SLAM_JSON, SLAM_TRAJECTORY_CSV
 from server.pipeline.gripper import fisheye_for
 from server.pipeline.slam import STAGE
-from server.pipeline.slam.config import VOCAB_ENV
+from server.pipeline.slam.config import VOCAB_ENV, SlamConfig
 from server.pipeline.slam.settings import SlamSettings, camera_to_body
 from server.pipeline.slam.summary import SlamSummary
 from server.pipeline.slam.vocab import build_vocabulary
@@ -135,6 +135,10 @@ def run(frames: int, blank_s: float, features: int, imu: bool, step: int, atlas:
             f"{100 * np.sqrt((direct**2).mean()) / path:.2f} %"
         )
         print("goals: ATE < 1 % of path, > 95 % tracked outside blanks, mapping >= 0.5x real time")
+        for k, a in enumerate(s.attempts, 1):
+            rms = "no tag" if a.tag_rms_m is None else f"tag RMS {100 * a.tag_rms_m:.2f} cm"
+            kept = " (kept)" if a.kept else ""
+            print(f"run {k}{kept}: {a.mode}, {a.tracked} tracked, {rms}, {a.seconds:.0f} s")
         for note in s.notes:
             print(f"note: {note}")
 
@@ -144,7 +148,12 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--frames", type=int, default=900)
     ap.add_argument("--blank-s", type=float, default=1.5)
     ap.add_argument("--features", type=int, default=2000)
-    ap.add_argument("--frame-step", type=int, default=2, help="track every n-th frame")
+    ap.add_argument(
+        "--frame-step",
+        type=int,
+        default=SlamConfig().frame_step,
+        help="track every n-th frame (default: the stage's)",
+    )
     ap.add_argument("--imu", action="store_true", help="give the clip IMU samples (inertial)")
     ap.add_argument("--atlas", action="store_true", help="have ORB-SLAM3 save its atlas")
     args = ap.parse_args(argv or [])

@@ -63,6 +63,15 @@ class SlamConfig(BaseModel):
         "tag's sightings above which SLAM runs again (good runs: 0.5-1.5 cm on the tests' "
         "clips); None: never; no rerun when the tag was not seen",
     )
+    mono_below_tracked: float | None = Field(
+        0.8,
+        ge=0,
+        le=1,
+        description="a mono-inertial run that tracked less than this share of the frames fed "
+        "is followed by a monocular one, kept when it tracks clearly more and the table tag "
+        "gives its scale (ORB-SLAM3 resets an inertial map on a loss before its inertial "
+        "initialisation has finished); None: never",
+    )
     timeout_s: float = 3600.0
 
 

@@ -226,11 +226,21 @@ def _run_orbslam3(ctx, chapters, times, episodes, t0):
         tag_dictionary=gripper.dictionary,
         tag_every=cfg.tag_every,
     )
-    run, attempts = _best_run(ctx, job, work, times, imu is not None, cfg)
+    attempts: list[SlamAttempt] = []
+    run = _best_run(ctx, job, work, times, cfg, attempts)
+    if _falls_short(run, len(fed), cfg) and not (ctx.raw / "slam" / USER_SETTINGS).exists():
+        (work / "mono").mkdir()
+        mono_settings = _settings_file(ctx, cfg, gripper.intrinsics, None, work / "mono")
+        mono_job = job.model_copy(
+            update={"inertial": False, "imu_npz": None, "settings": str(mono_settings.resolve())}
+        )
+        mono = _best_run(ctx, mono_job, work, times, cfg, attempts)
+        run = _better_mode(run, mono, len(fed), cfg)
+    run.attempt.kept = True
     notes += run.notes
     traj, result = run.traj, run.result
     summary = _summarise(
-        traj, episodes, "orbslam3", "mono-inertial" if imu is not None else "mono", str(vocab),
+        traj, episodes, "orbslam3", "mono-inertial" if run.inertial else "mono", str(vocab),
         run.scale_source, run.world, t0, notes,
     )  # fmt: skip
     summary.resolution = (cfg.settings.width, cfg.settings.height)
@@ -257,6 +267,7 @@ class _Run:
     """One ORB-SLAM3 pass, assembled and moved into the tag's frame."""
 
     work: Path
+    inertial: bool
     traj: Trajectory
     result: dict
     maps: int
@@ -265,61 +276,91 @@ class _Run:
     tag: tuple[int, float | None, float | None]  # sightings, RMS (m), scale
     notes: list[str]
     seconds: float  # with the child's start and vocabulary load
+    attempt: SlamAttempt
+    fed_tracked: int  # of the frames handed to ORB-SLAM3, those tracked
 
     @property
     def tag_rms_m(self) -> float | None:
         return self.tag[1]
 
 
-def _best_run(ctx, job: ChildJob, work: Path, times, inertial: bool, cfg: SlamConfig):
+def _best_run(ctx, job: ChildJob, work: Path, times, cfg: SlamConfig, attempts: list):
     """ORB-SLAM3 run until a run agrees with the table tag (at most `cfg.attempts` runs), and
-    the one that agrees best; a crash of the first run refuses the stage, of a later one
-    ends the reruns."""
-    runs: list[tuple[_Run, SlamAttempt]] = []
-    attempts: list[SlamAttempt] = []
-    for k in range(1, cfg.attempts + 1):
+    the one that agrees best; each run is added to `attempts`. A crash of the first run
+    refuses the stage, of a later one ends the reruns."""
+    runs: list[_Run] = []
+    for _ in range(cfg.attempts):
+        k = len(attempts) + 1
         t0 = time.monotonic()
         try:
-            run = _one_run(ctx, job, work / f"run{k}", times, inertial, cfg, k)
+            run = _one_run(ctx, job, work / f"run{k}", times, cfg, k)
         except StageRefused as exc:
             if not runs:
                 raise
-            failed = SlamAttempt(tracked=0, maps=0, tag_rms_m=None, seconds=0, note=str(exc))
-            failed.seconds = time.monotonic() - t0
+            failed = SlamAttempt(mode=_mode(job.inertial), tracked=0, maps=0, tag_rms_m=None,
+                                 seconds=time.monotonic() - t0, note=str(exc))  # fmt: skip
             attempts.append(failed)
             break
-        attempt = SlamAttempt(
-            tracked=int(run.traj.tracked.sum()),
-            maps=run.maps,
-            tag_rms_m=run.tag_rms_m,
-            seconds=run.seconds,
-            note="; ".join(run.notes) or None,
-        )
-        runs.append((run, attempt))
-        attempts.append(attempt)
+        runs.append(run)
+        attempts.append(run.attempt)
         if not _disagrees_with_tag(run, cfg):
             break
-    best = min(range(len(runs)), key=lambda i: _tag_disagreement(runs[i][0]))
-    run, attempt = runs[best]
-    attempt.kept = True
-    if len(attempts) > 1:
-        rms = ", ".join(_cm(a.tag_rms_m) for a in attempts)
-        run.notes.append(
-            f"ORB-SLAM3 ran {len(attempts)} times (table-tag RMS per run: {rms}; rerun above "
-            f"{_cm(cfg.rerun_above_tag_rms_m)}): kept run {attempts.index(attempt) + 1}"
+    best = min(runs, key=_tag_disagreement)
+    if len(runs) > 1:
+        rms = ", ".join(_cm(r.tag_rms_m) for r in runs)
+        best.notes.append(
+            f"ORB-SLAM3 ({_mode(job.inertial)}) ran {len(runs)} times (table-tag RMS per run: "
+            f"{rms}; rerun above {_cm(cfg.rerun_above_tag_rms_m)}): kept run "
+            f"{attempts.index(best.attempt) + 1}"
         )
-    return run, attempts
+    return best
 
 
-def _one_run(ctx, job: ChildJob, work: Path, times, inertial: bool, cfg: SlamConfig, k: int):
+def _one_run(ctx, job: ChildJob, work: Path, times, cfg: SlamConfig, k: int) -> _Run:
     t0 = time.monotonic()
-    label = "" if k == 1 else f" (run {k}: the last disagreed with the table tag)"
+    label = "" if k == 1 else f" (run {k})"
     maps, crash = run_child(job, work, lambda f, m: ctx.progress(f, m + label), cfg.timeout_s)
     notes = [crash] if crash else []
-    traj, result = _assemble(work, times, inertial, cfg)
-    traj, scale_source, world, tag = _world_frame(traj, result, inertial, notes)
+    traj, result = _assemble(work, times, job.inertial, cfg)
+    traj, scale_source, world, tag = _world_frame(traj, result, job.inertial, notes)
     seconds = time.monotonic() - t0
-    return _Run(work, traj, result, maps, scale_source, world, tag, notes, seconds)
+    attempt = SlamAttempt(
+        mode=_mode(job.inertial),
+        tracked=int(traj.tracked.sum()),
+        maps=maps,
+        tag_rms_m=tag[1],
+        seconds=seconds,
+        note="; ".join(notes) or None,
+    )
+    fed_tracked = int(traj.tracked[np.asarray(job.frames)].sum())
+    return _Run(work, job.inertial, traj, result, maps, scale_source, world, tag, notes,
+                seconds, attempt, fed_tracked)  # fmt: skip
+
+
+def _falls_short(run: _Run, fed: int, cfg: SlamConfig) -> bool:
+    """A mono-inertial run that tracked too little: ORB-SLAM3 resets an inertial map on a
+    loss before its inertial initialisation has finished (docs/slam.md)."""
+    limit = cfg.mono_below_tracked
+    return run.inertial and limit is not None and run.fed_tracked < limit * fed
+
+
+def _better_mode(inertial: _Run, mono: _Run, fed: int, cfg: SlamConfig) -> _Run:
+    """The monocular run when it tracked clearly more (5 % of the frames fed) and agrees
+    with the table tag, which gives its scale; else the inertial one."""
+    share = f"{inertial.fed_tracked / fed:.1%} vs monocular {mono.fed_tracked / fed:.1%}"
+    more = mono.fed_tracked >= inertial.fed_tracked + 0.05 * fed
+    agrees = mono.scale_source == "tag" and not _disagrees_with_tag(mono, cfg)
+    if more and agrees:
+        mono.notes.append(f"mono-inertial tracked too little ({share} of the frames fed): kept "
+                          "the monocular run, scaled by the table tag")  # fmt: skip
+        return mono
+    why = "not clearly more" if not more else f"monocular tag RMS {_cm(mono.tag_rms_m)}"
+    inertial.notes.append(f"mono-inertial tracked {share} ({why}): kept mono-inertial")
+    return inertial
+
+
+def _mode(inertial: bool) -> str:
+    return "mono-inertial" if inertial else "mono"
 
 
 def _tag_disagreement(run: _Run) -> tuple[bool, float]:

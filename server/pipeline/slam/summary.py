@@ -18,8 +18,10 @@ class EpisodeSlam(BaseModel):
 
 
 class SlamAttempt(BaseModel):
-    """One ORB-SLAM3 run of the stage (the stage runs again when a run disagrees with the tag)."""
+    """One ORB-SLAM3 run of the stage: it runs again when a run disagrees with the table tag,
+    and monocular when a mono-inertial run tracked too little (docs/slam.md)."""
 
+    mode: Literal["mono", "mono-inertial"]
     tracked: int
     maps: int
     tag_rms_m: float | None

@@ -75,3 +75,19 @@ def test_camera_orientation_from_cori_groups():
 def test_hero5_has_no_camera_orientation(hero5, tmp_path):
     run_imu(probe_chapters([hero5]), tmp_path)
     assert "cori_wxyz" not in np.load(tmp_path / IMU_NPZ)
+
+
+def test_hero5_gravity_lands_up_in_the_camera_through_umis_imu_extrinsics(hero5, tmp_path):
+    """The SLAM stage hands these samples to ORB-SLAM3 with UMI's IMU.T_b_c1 (body axes =
+    the raw GPMF order: up, right/left, forward/back). On the Karma's gimbal the camera is
+    held level, so the mean specific force, taken into camera axes (x right, y down, z
+    forward) through T_b_c1, must point up: -y. Only the gravity axis can be checked this
+    way; the signs of the other two axes are not (no camera orientation on a HERO5)."""
+    from server.pipeline.slam.settings import SlamSettings, camera_to_body
+
+    run_imu(probe_chapters([hero5]), tmp_path)
+    accel = np.load(tmp_path / IMU_NPZ)["accel"]
+    R_bc = camera_to_body(SlamSettings())[:3, :3]
+    in_camera = R_bc.T @ accel.mean(axis=0)
+    assert in_camera[1] < -9.0, in_camera
+    assert np.all(np.abs(in_camera[[0, 2]]) < 1.0), in_camera
