@@ -1,4 +1,4 @@
-"""`vitamin-device`: record | upload | status | recover | cameras | schema."""
+"""`vitamin-device`: record | upload | status | recover | cameras | calibrate-latency | schema."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ from pydantic import ValidationError
 from rich.console import Console
 from rich.progress import Progress, SpinnerColumn, TextColumn
 
-from device.config import ConfigError, DeviceConfig, load_config
+from device.config import ConfigError, DeviceConfig, config_path, load_config
 from shared.manifest import MANIFEST_NAME, manifest_json_schema, write_atomic
 from shared.mcapio import SegmentError, repair_segment
 
@@ -185,6 +185,99 @@ def cameras(
         write_config.parent.mkdir(parents=True, exist_ok=True)
         write_atomic(write_config, config_skeleton(found).encode())
         err.print(f"wrote {write_config} ({len(found)} camera(s))")
+
+
+@app.command("calibrate-latency")
+def calibrate_latency(
+    config: Path | None = CONFIG_OPTION,
+    camera: list[str] = typer.Option(
+        [], "--camera", help="calibrate only this camera (repeatable; the sync camera always)"
+    ),
+    seconds: float = typer.Option(
+        30.0, "--seconds", min=3.0, max=55.0, help="how long each camera films the screen"
+    ),
+    framebuffer: Path = typer.Option(
+        Path("/dev/fb0"), "--framebuffer", help="the screen (not used with synthetic cameras)"
+    ),
+    yes: bool = typer.Option(False, "--yes", "-y", help="do not wait for Enter per camera"),
+    write: bool = typer.Option(True, "--write/--no-write", help="store the offsets in the config"),
+) -> None:
+    """Measure each camera's constant latency relative to the sync camera's on a screen the
+    Pi draws markers on, and store it as `latency_ns` in the config (docs/contract.md)."""
+    from datetime import UTC, datetime
+
+    from rich.table import Table
+
+    from device.calibrate import (
+        REFERENCE,
+        FramebufferScreen,
+        VirtualScreen,
+        calibrate_camera,
+        relative_latencies,
+        set_latencies,
+    )
+    from device.latency_fit import CalibrationError
+    from device.sources.base import SourceError
+    from shared.clock import SessionClock
+
+    path = config_path(config)
+    cfg = _config(path)
+    names = [c.name for c in cfg.cameras]
+    if REFERENCE not in names:
+        _fail(f"{path}: no camera named {REFERENCE!r}; the offsets are relative to it")
+    unknown = sorted(set(camera) - set(names))
+    if unknown:
+        _fail(f"no camera named {unknown[0]!r} in {path} (it has {', '.join(names)})")
+    chosen = [c for c in cfg.cameras if c.name == REFERENCE or not camera or c.name in camera]
+    chosen.sort(key=lambda c: c.name != REFERENCE)  # the reference first
+    try:
+        synthetic = all(c.source == "synthetic" for c in chosen)
+        screen = VirtualScreen() if synthetic else FramebufferScreen(framebuffer)
+    except SourceError as exc:
+        _fail(_one_line(exc))
+    clock = SessionClock.start()
+    results = []
+    for index, cam in enumerate(chosen):
+        if not yes:
+            what = "open its finger and point it" if cam.name.startswith("tactile") else "point it"
+            typer.prompt(
+                f"{cam.name}: {what} at the screen, the marker filling most of its view; Enter",
+                default="",
+                show_default=False,
+                prompt_suffix=" ",
+            )
+        with Progress(SpinnerColumn(), TextColumn("{task.description}"), console=err,
+                      transient=True) as progress:  # fmt: skip
+            progress.add_task(f"{cam.name}: filming the screen for {seconds:g} s")
+            try:
+                results.append(calibrate_camera(cam, index, screen, seconds, clock))
+            except (CalibrationError, SourceError, OSError) as exc:
+                _fail(f"{_one_line(exc)}; {path} not changed")
+    results = relative_latencies(results, cfg.cameras)
+    table = Table(title=f"latency relative to the {REFERENCE} camera")
+    for column in ("camera", "latency ms", "sd ms", "measured ms", "exposure ms", "frames",
+                   "changes", "blends used"):  # fmt: skip
+        table.add_column(column, justify="left" if column == "camera" else "right")
+    ref = next(r for r in results if r.name == REFERENCE)
+    for r in results:
+        sd = r.fit.sd_ns if r.name == REFERENCE else (r.fit.sd_ns**2 + ref.fit.sd_ns**2) ** 0.5
+        exposure = "-" if r.fit.exposure_ns is None else f"{r.fit.exposure_ns / 1e6:.2f}"
+        table.add_row(r.name, f"{r.latency_ns / 1e6:.3f}", f"{sd / 1e6:.3f}",
+                      f"{r.fit.offset_ns / 1e6:.3f}", exposure, str(r.frames),
+                      str(r.fit.changes), str(r.fit.blends))  # fmt: skip
+    Console(width=120).print(table)
+    if not write:
+        return
+    stamp = datetime.now(UTC).strftime("%Y-%m-%dT%H:%MZ")
+    updates = {r.name: r.latency_ns for r in results if r.name != REFERENCE}
+    if not updates:
+        err.print(f"only the {REFERENCE} camera: nothing to write (its latency_ns is kept)")
+        return
+    try:
+        set_latencies(path, updates, note=f"calibrate-latency {stamp}")
+    except (ConfigError, OSError) as exc:
+        _fail(_one_line(exc))
+    err.print(f"wrote latency_ns of {', '.join(updates)} to {path}")
 
 
 @app.command()

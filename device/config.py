@@ -71,7 +71,16 @@ class CameraConfig(_Strict):
         f"synthetic sources); default {SYNC_PHASE_FPS} for the camera named sync, so that the "
         "page's refresh-drawn changes sweep its frames; set it to `fps` to keep one rate",
     )
-    pattern: Literal["moving", "sync"] = Field(default="moving", description="synthetic only")
+    pattern: Literal["moving", "sync"] = Field(
+        default="moving",
+        description="synthetic only; `calibrate-latency` films its screen with a `sync` camera, "
+        "a `moving` one does not see it",
+    )
+    synthetic_latency_ns: int = Field(
+        default=0,
+        description="synthetic only: its timestamps lag its exposure by this much (the true "
+        "lag that `calibrate-latency` should find)",
+    )
     timestamp: TimestampMark | None = Field(
         default=None,
         description="what the driver's timestamps mark, if not the source kind's default "
@@ -81,7 +90,9 @@ class CameraConfig(_Strict):
         default=None, ge=0, description="rolling shutter: first to last row's readout time"
     )
     latency_ns: int = Field(
-        default=0, description="the camera's constant lag (`vitamin-device calibrate-latency`)"
+        default=0,
+        description="the camera's constant lag relative to the sync camera's, subtracted from "
+        "its times (written by `vitamin-device calibrate-latency`; docs/contract.md)",
     )
 
     @field_validator("device")

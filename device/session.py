@@ -68,7 +68,7 @@ class Session:
             device_id=config.device_id,
             started_at=datetime_from_ns(clock.now_ns()),
             clock=ClockInfo(realtime_minus_monotonic_ns=clock.realtime_minus_monotonic_ns),
-            streams=[_stream_info(c) for c in config.cameras],
+            streams=[stream_info(c) for c in config.cameras],
             software_version=software_version(),
             recorder={"pid": os.getpid(), "flush_interval_s": config.thresholds.flush_interval_s},
         )
@@ -174,7 +174,7 @@ class Session:
         return manifest
 
 
-def _stream_info(camera: CameraConfig) -> StreamInfo:
+def stream_info(camera: CameraConfig) -> StreamInfo:
     return StreamInfo(
         name=camera.name,
         topic=camera.topic or "",

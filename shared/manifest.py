@@ -157,11 +157,14 @@ def manifest_json_schema() -> dict:
     return SessionManifest.model_json_schema()
 
 
-def write_atomic(path: Path, data: bytes) -> None:
-    """Write `data` to `path` so that a crash leaves either the old or the new file."""
+def write_atomic(path: Path, data: bytes, mode: int | None = None) -> None:
+    """Write `data` to `path` so that a crash leaves either the old or the new file
+    (`mode`: the new file's permissions, e.g. the old one's; default from the umask)."""
     tmp = path.with_name(f".{path.name}.tmp")
     try:
         with open(tmp, "wb") as f:
+            if mode is not None:
+                os.fchmod(f.fileno(), mode)
             f.write(data)
             f.flush()
             os.fsync(f.fileno())

@@ -41,6 +41,7 @@ def make_source(camera: CameraConfig, clock: SessionClock) -> Source:
             pattern=camera.pattern,
             screen=_endless_screen(clock) if camera.pattern == "sync" else None,
             exposure_us=camera.exposure_us,
+            latency_ns=camera.synthetic_latency_ns,
         ),
     )
 

@@ -9,7 +9,8 @@ Timing mimics a V4L2 camera: frame k is captured at open + k * period on
 CLOCK_MONOTONIC (plus optional jitter); a reader more than `buffers` frames late loses
 frames, which shows as a sequence gap. Each frame's exposure starts at its true capture
 time, the instant its timestamp names (the aligner's convention, see the README); jitter
-moves the timestamp, not the exposure.
+and `latency_ns` (a constant lag, what `vitamin-device calibrate-latency` measures) move
+the timestamp, not the exposure.
 A `Plug` simulates pulling the USB cable.
 """
 
@@ -59,6 +60,7 @@ class SyntheticOptions:
     exposure_us: int | None = None  # None: the whole frame period
     noise: float = 0.0  # std of gaussian pixel noise
     jitter_ns: int = 0  # capture times jitter uniformly by +- this much
+    latency_ns: int = 0  # timestamps lag the exposure by this much (a camera's constant lag)
     seed: int = 0
     quality: int = 85
     max_frames: int | None = None
@@ -139,7 +141,8 @@ class SyntheticSource(Source):
                     continue
             jitter = self._jitter.randint(-opts.jitter_ns, opts.jitter_ns) if opts.jitter_ns else 0
             captured_ns = self.clock.from_monotonic_ns(due)
-            yield Frame(self._render(k, captured_ns), captured_ns + jitter, k, opts.exposure_us)
+            stamp = captured_ns + jitter + opts.latency_ns
+            yield Frame(self._render(k, captured_ns), stamp, k, opts.exposure_us)
             k += 1
 
     def _check_plug(self) -> None:

@@ -1,0 +1,139 @@
+"""`vitamin-device calibrate-latency` on synthetic cameras that film the Pi's marker screen
+with a known lag: real JPEG frames, real ArUco detection, the real CLI and config file,
+then the real recorder writing the calibrated offsets into the manifest."""
+
+from __future__ import annotations
+
+import os
+import tomllib
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from device.calibrate import VirtualScreen, calibrate_camera, set_latencies
+from device.cli import app
+from device.config import ConfigError, load_config, parse_config
+from device.session import stream_info
+from shared.clock import SessionClock
+from shared.manifest import read_manifest
+
+SIZE = 'width = 240\nheight = 180\nsource = "synthetic"\n'
+HEAD = """# the lab's gripper
+device_id = "test-pi"
+data_dir = "{data}"
+start_session_at_boot = false
+
+[thresholds]
+long_press_s = 0.6
+debounce_s = 0.02
+free_space_floor = 0
+free_space_warn = 0
+"""
+
+
+def camera_table(name: str, *lines: str) -> str:
+    return f'\n[[cameras]]\nname = "{name}"\n{SIZE}' + "".join(f"{line}\n" for line in lines)
+
+
+def write_config(tmp_path: Path, *tables: str) -> Path:
+    path = tmp_path / "device.toml"
+    path.write_text(
+        HEAD.format(data=tmp_path / "data")
+        + "".join(tables)
+        + '\n[server]\nurl = "http://127.0.0.1:9"\ntoken = "vtm_secret"  # keep me\n'
+    )
+    path.chmod(0o600)
+    return path
+
+
+def latencies(path: Path) -> dict[str, int | None]:
+    cameras = tomllib.loads(path.read_text())["cameras"]
+    return {c["name"]: c.get("latency_ns") for c in cameras}
+
+
+def test_known_latencies_are_recovered_relative_to_the_sync_camera_and_recorded(
+    tmp_path, rig_factory, wait_for
+):
+    """True lags: sync 2 ms, tactile_left 9.3 ms, tactile_right 2 ms; the screen's draw
+    times are the Pi's. Stored relative to the sync camera: 7.3 ms and 0."""
+    path = write_config(
+        tmp_path,
+        camera_table("sync", 'pattern = "sync"', "exposure_us = 15000",
+                     "synthetic_latency_ns = 2000000"),
+        camera_table("tactile_left", 'pattern = "sync"', "exposure_us = 20000",
+                     "synthetic_latency_ns = 9300000", "latency_ns = 123  # an old value"),
+        camera_table("tactile_right", 'pattern = "sync"', "exposure_us = 12000",
+                     "synthetic_latency_ns = 2000000"),
+    )  # fmt: skip
+    before = path.read_text().splitlines()
+    result = CliRunner().invoke(
+        app, ["calibrate-latency", "-c", str(path), "--seconds", "10", "--yes"]
+    )
+    assert result.exit_code == 0, result.output
+    assert "tactile_left" in result.stdout and "sd ms" in result.stdout
+    got = latencies(path)
+    assert got["sync"] is None  # the reference keeps its own (none: 0)
+    assert abs(got["tactile_left"] - 7_300_000) < 500_000, got
+    assert abs(got["tactile_right"]) < 500_000, got
+    after = path.read_text().splitlines()
+    changed = [line for line in after if line not in before]
+    assert len(changed) == 2 and all(c.startswith("latency_ns = ") for c in changed), changed
+    assert [line for line in before if line not in after] == ["latency_ns = 123  # an old value"]
+    assert os.stat(path).st_mode & 0o777 == 0o600  # it holds the server token
+
+    config = load_config(path)
+    rig = rig_factory(config)
+    rig.recorder.start()
+    rig.press()
+    wait_for(lambda: rig.frames("tactile_left") >= 5, what="frames")
+    session_dir = rig.recorder.session.dir
+    rig.long_press()
+    wait_for(lambda: rig.recorder.finished, what="session end")
+    streams = {s.name: s for s in read_manifest(session_dir).streams}
+    assert streams["tactile_left"].latency_ns == got["tactile_left"]
+    assert streams["tactile_right"].latency_ns == got["tactile_right"]
+    assert streams["sync"].latency_ns == 0
+
+
+def test_a_camera_that_sees_no_marker_is_refused_and_the_config_kept(tmp_path):
+    path = write_config(
+        tmp_path,
+        camera_table("sync", 'pattern = "sync"', "exposure_us = 15000"),
+        camera_table("tactile_left", 'pattern = "moving"'),  # covered: the room, no screen
+    )
+    before = path.read_bytes()
+    result = CliRunner().invoke(
+        app, ["calibrate-latency", "-c", str(path), "--seconds", "8"], input="\n\n"
+    )
+    assert result.exit_code == 1
+    assert "tactile_left: open its finger and point it at the screen" in result.output
+    assert "tactile_left: saw no marker in" in result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1
+    assert path.read_bytes() == before
+
+
+def test_unknown_exposure_is_fitted_and_the_offset_gives_the_true_mid_exposure():
+    """No exposure in the config: the offset takes the model's mid-exposure (the timestamp,
+    for exposure-start stamps and no exposure) to the true one, half a frame later."""
+    camera = parse_config(
+        {"cameras": [{"name": "tactile_right", "source": "synthetic", "pattern": "sync",
+                      "width": 240, "height": 180, "synthetic_latency_ns": 4_000_000}]}
+    ).cameras[0]  # fmt: skip
+    r = calibrate_camera(camera, 0, VirtualScreen(), 8.0, SessionClock.start())
+    period = 1e9 / camera.fps  # the synthetic camera exposes its whole frame period
+    assert not r.fit.exposure_known
+    assert abs(r.fit.exposure_ns - period) < 1_500_000, r.fit
+    assert abs(r.fit.offset_ns - (4_000_000 - period / 2)) < 500_000, r.fit
+    # what the pipeline computes, t + offset(model) - latency, is the true mid-exposure
+    info = stream_info(camera).model_copy(update={"latency_ns": round(r.fit.offset_ns)})
+    true_mid_minus_t = -4_000_000 + period / 2
+    assert abs(info.mid_exposure_offset_ns() - true_mid_minus_t) < 500_000
+
+
+def test_a_config_without_the_camera_table_is_refused_unchanged(tmp_path):
+    path = tmp_path / "device.toml"
+    path.write_text('cameras = [{name = "sync", source = "synthetic"}]\n')
+    with pytest.raises(ConfigError, match="no \\[\\[cameras\\]\\] table with name = 'sync'"):
+        set_latencies(path, {"sync": 5})
+    assert path.read_text() == 'cameras = [{name = "sync", source = "synthetic"}]\n'
