@@ -136,7 +136,10 @@ class FramebufferScreen:
         try:
             blanks = [self._vsync() for _ in range(13)]
         except OSError as exc:
-            raise SourceError(f"framebuffer: no vertical-blank wait ({exc})") from None
+            raise SourceError(
+                f"framebuffer: no vertical-blank wait ({exc}); a desktop holding the display "
+                "refuses it: run from the text console"
+            ) from None
         period = float(np.median(np.diff(blanks)))
         rows = (self._y0 + self.module, self._y0 + 7 * self.module)  # the marker's black square
         to_middle = round(period * (rows[0] + rows[1]) / 2 / self.height)
@@ -160,9 +163,12 @@ class FramebufferScreen:
 # --- filming -----------------------------------------------------------------------------
 
 
-def open_source(camera: CameraConfig, clock: SessionClock, screen_at: tuple) -> Source:
+def open_source(
+    camera: CameraConfig, clock: SessionClock, screen_at: tuple, synthetic: dict | None = None
+) -> Source:
     """The camera's source; a synthetic one films the calibration screen (pattern `sync`)
-    or sees none (`moving`), its timestamps lagging by `synthetic_latency_ns`."""
+    or sees none (`moving`), its timestamps lagging by `synthetic_latency_ns`
+    (`synthetic`: more `SyntheticOptions`, e.g. a benchmark's timestamp jitter)."""
     if camera.source == "synthetic":
         from device.sources.synthetic import SyntheticOptions, SyntheticSource
         from shared.sync_markers import SyncScreen
@@ -180,9 +186,12 @@ def open_source(camera: CameraConfig, clock: SessionClock, screen_at: tuple) -> 
                 exposure_us=camera.exposure_us,
                 latency_ns=camera.synthetic_latency_ns,
                 realtime=False,  # frames as fast as they render, times one period apart
-                seed=zlib.crc32(camera.name.encode()) & 0xFFFF,
-                noise=1.0,
-            ),
+                **{
+                    "seed": zlib.crc32(camera.name.encode()) & 0xFFFF,
+                    "noise": 1.0,
+                    **(synthetic or {}),
+                },
+            ),  # fmt: skip
         )
     from device.sources import make_source
 
@@ -194,10 +203,11 @@ def film(
     screen: VirtualScreen | FramebufferScreen,
     schedule: MarkerSchedule,
     clock: SessionClock,
+    synthetic: dict | None = None,
 ) -> tuple[list[Frame], Shown]:
     """Open the camera, play the schedule on the screen, keep the frames while it runs."""
     start_ns = clock.now_ns() + int(LEAD_S * 1e9)
-    source = open_source(camera, clock, (start_ns, schedule))
+    source = open_source(camera, clock, (start_ns, schedule), synthetic)
     if camera.phase_fps is not None:  # the sync camera's rate in the sync phases (29.5 fps),
         source.set_frame_rate(camera.phase_fps)  # which sweeps a 60 Hz screen's refreshes
     result: dict[str, Shown | BaseException] = {}
@@ -269,11 +279,12 @@ def calibrate_camera(
     screen: VirtualScreen | FramebufferScreen,
     seconds: float,
     clock: SessionClock,
+    synthetic: dict | None = None,
 ) -> CameraResult:
     """Film the `index`-th camera's schedule and fit its offset (raises `CalibrationError`,
     `SourceError`)."""
     schedule = schedule_for(index, seconds)
-    frames, shown = film(camera, screen, schedule, clock)
+    frames, shown = film(camera, screen, schedule, clock, synthetic)
     sweep = shown.sweep_ns + (camera.readout_us or 0) * 1000  # the screen's and the sensor's
     obs = observations(camera, frames)
     fit = fit_offset(obs, shown.change_ns, shown.ids, camera.name, sweep_ns=sweep)
