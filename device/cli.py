@@ -255,15 +255,15 @@ def calibrate_latency(
                 _fail(f"{_one_line(exc)}; {path} not changed")
     results = relative_latencies(results, cfg.cameras)
     table = Table(title=f"latency relative to the {REFERENCE} camera")
-    for column in ("camera", "latency ms", "sd ms", "measured ms", "exposure ms", "frames",
-                   "changes", "blends used"):  # fmt: skip
+    for column in ("camera", "latency ms", "sd ms", "measured ms", "exposure ms", "gamma",
+                   "frames", "changes", "blends used"):  # fmt: skip
         table.add_column(column, justify="left" if column == "camera" else "right")
     ref = next(r for r in results if r.name == REFERENCE)
     for r in results:
         sd = r.fit.sd_ns if r.name == REFERENCE else (r.fit.sd_ns**2 + ref.fit.sd_ns**2) ** 0.5
         exposure = "-" if r.fit.exposure_ns is None else f"{r.fit.exposure_ns / 1e6:.2f}"
         table.add_row(r.name, f"{r.latency_ns / 1e6:.3f}", f"{sd / 1e6:.3f}",
-                      f"{r.fit.offset_ns / 1e6:.3f}", exposure, str(r.frames),
+                      f"{r.fit.offset_ns / 1e6:.3f}", exposure, f"{r.fit.gamma:.2f}", str(r.frames),
                       str(r.fit.changes), str(r.fit.blends))  # fmt: skip
     Console(width=120).print(table)
     if not write:

@@ -17,8 +17,10 @@ interval): those are counted as a check.
 
 alpha is measured against the camera's own pure images of both markers (per-pixel medians
 of the frames that show each), separately over the pixels that turn brighter and those
-that turn darker, and averaged: a camera's response curve (gamma) bends the two the
-opposite way, so its error cancels to first order and fully at alpha = 1/2.
+that turn darker, and averaged. A camera's response curve bends those two the opposite
+way, so it is measured from them: the exponent gamma of light = (code / 255) ** gamma at
+which they agree best over all blends (1 for a linear camera, about 2.2 for sRGB-like
+encoding); the blends are then read in light.
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ MIN_CONTRAST = 40.0  # code values two markers' pure images must differ by at a 
 MIN_TEMPLATE_FRAMES = 3  # frames that show a marker, for its pure image
 MIN_CHANGES = 10
 MIN_BLENDS = 6
+GAMMA_BLENDS = 40  # blends the response curve is measured from, at most
 MIN_ALPHA_SPREAD = 0.15  # sd of alpha needed to tell the exposure from the offset
 OUTLIER_SD = 4.0
 BRACKET_TOLERANCE_NS = 1_000_000
@@ -68,18 +71,59 @@ class OffsetFit:
     dropped: int  # blended frames dropped as outliers
     bracket_violations: int  # pure frames that contradict the fit by > 1 ms
     brackets: int
+    gamma: float = 1.0  # the camera's response: light = (code / 255) ** gamma
 
 
-def blend_fraction(image: np.ndarray, old: np.ndarray, new: np.ndarray) -> float | None:
-    """The fraction of `new` in `image` (pure images `old`, `new`); None: too little contrast."""
+def _fractions(
+    image: np.ndarray, old: np.ndarray, new: np.ndarray, gamma: float = 1.0
+) -> tuple[float, float] | None:
+    """The fraction of `new` in `image` over the pixels that brighten and those that darken
+    (pure images `old`, `new`; code values taken to light as (v / 255) ** gamma)."""
     d = new - old
-    parts = []
-    for mask in (d > MIN_CONTRAST, d < -MIN_CONTRAST):
-        if mask.sum() < 20:
-            return None
-        dm = d[mask]
-        parts.append(float(np.dot(image[mask] - old[mask], dm) / np.dot(dm, dm)))
-    return float(np.clip(np.mean(parts), 0.0, 1.0))
+    up, down = d > MIN_CONTRAST, d < -MIN_CONTRAST
+    if up.sum() < 20 or down.sum() < 20:
+        return None
+    parts = [_side_fraction(image[m] / 255, old[m] / 255, new[m] / 255, gamma) for m in (up, down)]
+    return parts[0], parts[1]
+
+
+def blend_fraction(
+    image: np.ndarray, old: np.ndarray, new: np.ndarray, gamma: float = 1.0
+) -> float | None:
+    """The fraction of `new` in `image` (pure images `old`, `new`); None: too little contrast."""
+    parts = _fractions(image, old, new, gamma)
+    return None if parts is None else float(np.clip(np.mean(parts), 0.0, 1.0))
+
+
+def _side_fraction(x: np.ndarray, o: np.ndarray, n: np.ndarray, gamma: float) -> float:
+    """The fraction of `n` in `x` in light, all three in [0, 1] code values."""
+    lo, dn = np.clip(o, 0, 1) ** gamma, np.clip(n, 0, 1) ** gamma - np.clip(o, 0, 1) ** gamma
+    return float(np.dot(np.clip(x, 0, 1) ** gamma - lo, dn) / max(float(np.dot(dn, dn)), 1e-12))
+
+
+def response_gamma(blends: list[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> float:
+    """The exponent taking the camera's code values to light, (v / 255) ** gamma: where the
+    brightening and darkening pixels of the same blends agree best (a grid, then a finer one
+    around its best). 1 when too few blends say."""
+    if len(blends) < MIN_BLENDS:
+        return 1.0
+    sides = []  # per blend and side: code values (image, old, new) of its changing pixels
+    for image, old, new in blends[:: max(1, len(blends) // GAMMA_BLENDS)]:
+        d = new - old
+        masks = (d > MIN_CONTRAST, d < -MIN_CONTRAST)
+        sides.append([(image[m] / 255, old[m] / 255, new[m] / 255) for m in masks])
+
+    def disagreement(gamma: float) -> float:
+        total = 0.0
+        for pair in sides:
+            up, down = (_side_fraction(*side, gamma) for side in pair)
+            total += (up - down) ** 2
+        return total
+
+    grid = np.geomspace(0.4, 3.0, 21)
+    best = grid[int(np.argmin([disagreement(g) for g in grid]))]
+    fine = best * np.geomspace(0.9, 1.1, 11)
+    return float(fine[int(np.argmin([disagreement(g) for g in fine]))])
 
 
 def fit_offset(
@@ -125,22 +169,28 @@ def fit_offset(
         if len(frames) >= MIN_TEMPLATE_FRAMES:
             pure[marker] = np.median(images[frames], axis=0)
 
+    candidates = [  # (frame, change, old marker's pure image, new marker's)
+        (j, k, pure[int(change_ids[k - 1])], pure[int(change_ids[k])])
+        for p, q, k in transitions
+        if int(change_ids[k - 1]) in pure and int(change_ids[k]) in pure
+        for j in range(p, q + 1)
+    ]
+    rough = [(images[j], a, b) for j, _, a, b in candidates]
+    gamma = response_gamma(
+        [blend for blend in rough if 0.1 < (blend_fraction(*blend) or 0.0) < 0.9]
+    )
     readings = []  # (y = t + M - c, alpha, exposure)
     brackets = []  # (y, +1: pure new, window after c; -1: pure old, window before c, e)
-    for p, q, k in transitions:
-        a, b = int(change_ids[k - 1]), int(change_ids[k])
-        if a not in pure or b not in pure:
+    for j, k, old, new in candidates:
+        alpha = blend_fraction(images[j], old, new, gamma)
+        if alpha is None:
             continue
-        for j in range(p, q + 1):
-            alpha = blend_fraction(images[j], pure[a], pure[b])
-            if alpha is None:
-                continue
-            y = float(obs.times_ns[j] + obs.mid_offset_ns[j] - change_ns[k])
-            e = float(obs.exposure_ns[j])
-            if PURE < alpha < 1 - PURE:
-                readings.append((y, alpha, e))
-            elif e > 0:
-                brackets.append((y, 1.0 if alpha >= 1 - PURE else -1.0, e))
+        y = float(obs.times_ns[j] + obs.mid_offset_ns[j] - change_ns[k])
+        e = float(obs.exposure_ns[j])
+        if PURE < alpha < 1 - PURE:
+            readings.append((y, alpha, e))
+        elif e > 0:
+            brackets.append((y, 1.0 if alpha >= 1 - PURE else -1.0, e))
     if len(readings) < MIN_BLENDS:
         raise CalibrationError(
             f"{name}: {len(readings)} frames caught a change inside their exposure, needs "
@@ -192,6 +242,7 @@ def fit_offset(
         dropped=int((~keep).sum()),
         bracket_violations=int(violations),
         brackets=len(brackets),
+        gamma=gamma,
     )
 
 

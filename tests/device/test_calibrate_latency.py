@@ -4,6 +4,7 @@ then the real recorder writing the calibrated offsets into the manifest."""
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import tomllib
 from pathlib import Path
@@ -11,14 +12,15 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from device.calibrate import VirtualScreen, calibrate_camera, set_latencies
+from device.calibrate import VirtualScreen, film, observations, schedule_for, set_latencies
 from device.cli import app
 from device.config import ConfigError, load_config, parse_config
+from device.latency_fit import fit_offset
 from device.session import stream_info
 from shared.clock import SessionClock
 from shared.manifest import read_manifest
 
-SIZE = 'width = 240\nheight = 180\nsource = "synthetic"\n'
+SIZE = 'width = 160\nheight = 120\nsource = "synthetic"\n'
 HEAD = """# the lab's gripper
 device_id = "test-pi"
 data_dir = "{data}"
@@ -113,22 +115,43 @@ def test_a_camera_that_sees_no_marker_is_refused_and_the_config_kept(tmp_path):
     assert path.read_bytes() == before
 
 
-def test_unknown_exposure_is_fitted_and_the_offset_gives_the_true_mid_exposure():
-    """No exposure in the config: the offset takes the model's mid-exposure (the timestamp,
-    for exposure-start stamps and no exposure) to the true one, half a frame later."""
+@pytest.fixture(scope="module")
+def unknown_exposure_film():
+    """One camera without an exposure in its config (the synthetic one exposes its whole
+    frame period), 4 ms late, filmed once: (camera, observations, what the screen showed)."""
     camera = parse_config(
         {"cameras": [{"name": "tactile_right", "source": "synthetic", "pattern": "sync",
-                      "width": 240, "height": 180, "synthetic_latency_ns": 4_000_000}]}
+                      "width": 160, "height": 120, "synthetic_latency_ns": 4_000_000}]}
     ).cameras[0]  # fmt: skip
-    r = calibrate_camera(camera, 0, VirtualScreen(), 8.0, SessionClock.start())
-    period = 1e9 / camera.fps  # the synthetic camera exposes its whole frame period
-    assert not r.fit.exposure_known
-    assert abs(r.fit.exposure_ns - period) < 1_500_000, r.fit
-    assert abs(r.fit.offset_ns - (4_000_000 - period / 2)) < 500_000, r.fit
+    frames, shown = film(camera, VirtualScreen(), schedule_for(0, 8.0), SessionClock.start())
+    return camera, observations(camera, frames), shown
+
+
+def test_unknown_exposure_is_fitted_and_the_offset_gives_the_true_mid_exposure(
+    unknown_exposure_film,
+):
+    """The offset takes the model's mid-exposure (the timestamp itself, for exposure-start
+    stamps and no exposure) to the true one, half a frame later."""
+    camera, obs, shown = unknown_exposure_film
+    fit = fit_offset(obs, shown.change_ns, shown.ids)
+    period = 1e9 / camera.fps
+    assert not fit.exposure_known
+    assert abs(fit.exposure_ns - period) < 1_500_000, fit
+    assert abs(fit.offset_ns - (4_000_000 - period / 2)) < 500_000, fit
     # what the pipeline computes, t + offset(model) - latency, is the true mid-exposure
-    info = stream_info(camera).model_copy(update={"latency_ns": round(r.fit.offset_ns)})
-    true_mid_minus_t = -4_000_000 + period / 2
-    assert abs(info.mid_exposure_offset_ns() - true_mid_minus_t) < 500_000
+    info = stream_info(camera).model_copy(update={"latency_ns": round(fit.offset_ns)})
+    assert abs(info.mid_exposure_offset_ns() - (period / 2 - 4_000_000)) < 500_000
+
+
+def test_a_camera_response_curve_is_measured_and_does_not_bias_the_offset(
+    unknown_exposure_film,
+):
+    """The same frames as an sRGB-like camera encodes them (code = 255 (light) ** (1/2.2))."""
+    camera, obs, shown = unknown_exposure_film
+    encoded = 255 * (obs.images / 255.0) ** (1 / 2.2)
+    fit = fit_offset(dataclasses.replace(obs, images=encoded), shown.change_ns, shown.ids)
+    assert abs(fit.gamma - 2.2) < 0.3, fit
+    assert abs(fit.offset_ns - (4_000_000 - 1e9 / camera.fps / 2)) < 500_000, fit
 
 
 def test_a_config_without_the_camera_table_is_refused_unchanged(tmp_path):
