@@ -95,20 +95,24 @@ class FramebufferScreen:
     to the framebuffer (group `video`).
     """
 
-    def __init__(self, path: Path = Path("/dev/fb0"), height_fraction: float = 0.4) -> None:
-        sysfs = Path("/sys/class/graphics") / path.name
+    def __init__(
+        self,
+        path: Path = Path("/dev/fb0"),
+        height_fraction: float = 0.4,
+        sysfs: Path = Path("/sys/class/graphics"),
+    ) -> None:
+        sysfs = sysfs / path.name
         try:
             width, height = (int(v) for v in (sysfs / "virtual_size").read_text().split(","))
             self.bpp = int((sysfs / "bits_per_pixel").read_text())
             self.stride = int((sysfs / "stride").read_text())
+            if self.bpp not in (16, 32):
+                raise ValueError(f"{self.bpp} bits per pixel; needs 16 or 32")
+            self._mem = np.memmap(path, np.uint8, "r+", shape=(height, self.stride))
             self._fd = os.open(path, os.O_RDWR)
         except (OSError, ValueError) as exc:
             raise SourceError(f"{path}: cannot use the framebuffer ({exc})") from None
-        if self.bpp not in (16, 32):
-            os.close(self._fd)
-            raise SourceError(f"{path}: {self.bpp} bits per pixel; needs 16 or 32")
         self.width, self.height = width, height
-        self._mem = np.memmap(path, np.uint8, "r+", shape=(height, self.stride))
         module = max(1, int(height * height_fraction) // 8)
         self.box = (8 * module, 13 * module)  # the screen layout's size, rows x columns
         self.module = module
@@ -122,17 +126,25 @@ class FramebufferScreen:
             return px.astype("<u2").view(np.uint8).reshape(gray.shape[0], -1)
         return (g * 0x010101).astype("<u4").view(np.uint8).reshape(gray.shape[0], -1)
 
-    def _write(self, px: np.ndarray) -> None:
+    def show(self, px: np.ndarray) -> None:
+        """Write `rendered` pixels into the marker's box, top row first."""
         bytes_pp = self.bpp // 8
         x0 = self._x0 * bytes_pp
         self._mem[self._y0 : self._y0 + px.shape[0], x0 : x0 + px.shape[1]] = px
+
+    def rendered(self, marker: int) -> np.ndarray:
+        """The marker's layout in the framebuffer's pixel format, ready to write."""
+        return self._pixels(render_screen(marker, False, self.module, field=False))
+
+    def clear(self) -> None:
+        self._mem[:, : self.width * self.bpp // 8] = 255  # white all over
 
     def _vsync(self) -> int:
         fcntl.ioctl(self._fd, FBIO_WAITFORVSYNC, b"\0\0\0\0")
         return time.clock_gettime_ns(time.CLOCK_MONOTONIC)
 
     def play(self, schedule: MarkerSchedule, start_ns: int, clock: SessionClock) -> Shown:
-        self._mem[:, : self.width * self.bpp // 8] = 255  # white all over
+        self.clear()
         try:
             blanks = [self._vsync() for _ in range(13)]
         except OSError as exc:
@@ -145,16 +157,16 @@ class FramebufferScreen:
         to_middle = round(period * (rows[0] + rows[1]) / 2 / self.height)
         drawn = []
         for c, marker in zip(schedule.change_ns, schedule.ids, strict=True):
-            px = self._pixels(render_screen(marker, False, self.module, field=False))
+            px = self.rendered(marker)
             due = start_ns + c - clock.realtime_minus_monotonic_ns
             while (wait := due - time.clock_gettime_ns(time.CLOCK_MONOTONIC)) > 4_000_000:
                 time.sleep((wait - 3_000_000) / 1e9)
             t = self._vsync()
-            self._write(px)
+            self.show(px)
             drawn.append(clock.from_monotonic_ns(t) + to_middle)
         due = start_ns + schedule.end_ns - clock.realtime_minus_monotonic_ns
         time.sleep(max(0.0, (due - time.clock_gettime_ns(time.CLOCK_MONOTONIC)) / 1e9))
-        self._mem[:, : self.width * self.bpp // 8] = 255
+        self.clear()
         self._mem.flush()
         sweep = period * (rows[1] - rows[0]) / self.height
         return Shown(np.asarray(drawn, np.int64), np.asarray(schedule.ids), drawn[-1] + 1, sweep)

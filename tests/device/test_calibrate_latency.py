@@ -9,16 +9,26 @@ import os
 import tomllib
 from pathlib import Path
 
+import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from device.calibrate import VirtualScreen, film, observations, schedule_for, set_latencies
+from device.calibrate import (
+    FramebufferScreen,
+    VirtualScreen,
+    film,
+    observations,
+    schedule_for,
+    set_latencies,
+)
 from device.cli import app
 from device.config import ConfigError, load_config, parse_config
 from device.latency_fit import fit_offset
 from device.session import stream_info
+from device.sources.base import SourceError
 from shared.clock import SessionClock
 from shared.manifest import read_manifest
+from shared.sync_markers import render_screen
 
 SIZE = 'width = 160\nheight = 120\nsource = "synthetic"\n'
 HEAD = """# the lab's gripper
@@ -160,3 +170,29 @@ def test_a_config_without_the_camera_table_is_refused_unchanged(tmp_path):
     with pytest.raises(ConfigError, match="no \\[\\[cameras\\]\\] table with name = 'sync'"):
         set_latencies(path, {"sync": 5})
     assert path.read_text() == 'cameras = [{name = "sync", source = "synthetic"}]\n'
+
+
+def test_the_framebuffer_screen_draws_the_layout_and_needs_a_vertical_blank(tmp_path):
+    """A file in the framebuffer's place (its sysfs geometry beside it): the marker lands
+    in its box as XRGB8888, and without a vertical-blank wait the screen refuses to play."""
+    sysfs = tmp_path / "sys" / "fb0"
+    sysfs.mkdir(parents=True)
+    for name, value in {
+        "virtual_size": "320,240",
+        "bits_per_pixel": "32",
+        "stride": "1280",
+    }.items():
+        (sysfs / name).write_text(value + "\n")
+    fb = tmp_path / "fb0"
+    fb.write_bytes(bytes(1280 * 240))
+    screen = FramebufferScreen(fb, sysfs=tmp_path / "sys")
+    screen.clear()
+    screen.show(screen.rendered(123))
+    pixels = np.frombuffer(fb.read_bytes(), np.uint8).reshape(240, 320, 4)
+    expected = render_screen(123, False, screen.module, field=False)
+    y0, x0 = (240 - expected.shape[0]) // 2, (320 - expected.shape[1]) // 2
+    box = pixels[y0 : y0 + expected.shape[0], x0 : x0 + expected.shape[1], :3]
+    assert np.array_equal(box, np.repeat(expected[..., None], 3, axis=2))
+    assert (pixels[:y0, :, :3] == 255).all()  # white around it
+    with pytest.raises(SourceError, match="no vertical-blank wait"):
+        screen.play(schedule_for(0, 3.0), 0, SessionClock.start())
