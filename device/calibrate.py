@@ -16,6 +16,7 @@ from __future__ import annotations
 import fcntl
 import os
 import re
+import struct
 import threading
 import time
 import tomllib
@@ -78,6 +79,7 @@ class VirtualScreen:
 
 
 FBIO_WAITFORVSYNC = 0x40044620  # _IOW('F', 0x20, __u32), linux/fb.h
+FBIOGET_VSCREENINFO = 0x4600  # struct fb_var_screeninfo (160 bytes): xres, yres, ...
 
 
 class FramebufferScreen:
@@ -112,12 +114,19 @@ class FramebufferScreen:
             self._fd = os.open(path, os.O_RDWR)
         except (OSError, ValueError) as exc:
             raise SourceError(f"{path}: cannot use the framebuffer ({exc})") from None
-        self.width, self.height = width, height
-        module = max(1, int(height * height_fraction) // 8)
+        self.width = width  # the whole (virtual) buffer, cleared white
+        try:  # the visible part of it
+            info = fcntl.ioctl(self._fd, FBIOGET_VSCREENINFO, bytes(160))
+            xres, yres, _, _, xoff, yoff = struct.unpack_from("6I", info)
+        except OSError:  # not a framebuffer device (a file in its place): all of it
+            xres, yres, xoff, yoff = width, height, 0, 0
+        self.height = yres  # visible rows: the scan-out's
+        module = max(1, int(yres * height_fraction) // 8)
         self.box = (8 * module, 13 * module)  # the screen layout's size, rows x columns
         self.module = module
-        self._y0 = (height - self.box[0]) // 2
-        self._x0 = (width - self.box[1]) // 2
+        self._top = (yres - self.box[0]) // 2  # the box's first row on the screen
+        self._y0 = yoff + self._top
+        self._x0 = xoff + (xres - self.box[1]) // 2
 
     def _pixels(self, gray: np.ndarray) -> np.ndarray:
         g = gray.astype(np.uint32)
@@ -153,7 +162,7 @@ class FramebufferScreen:
                 "refuses it: run from the text console"
             ) from None
         period = float(np.median(np.diff(blanks)))
-        rows = (self._y0 + self.module, self._y0 + 7 * self.module)  # the marker's black square
+        rows = (self._top + self.module, self._top + 7 * self.module)  # the marker's black square
         to_middle = round(period * (rows[0] + rows[1]) / 2 / self.height)
         drawn = []
         for c, marker in zip(schedule.change_ns, schedule.ids, strict=True):

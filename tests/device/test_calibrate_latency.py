@@ -23,7 +23,7 @@ from device.calibrate import (
 )
 from device.cli import app
 from device.config import ConfigError, load_config, parse_config
-from device.latency_fit import fit_offset
+from device.latency_fit import MIN_BLENDS, CalibrationError, fit_offset
 from device.session import stream_info
 from device.sources.base import SourceError
 from shared.clock import SessionClock
@@ -162,6 +162,20 @@ def test_a_camera_response_curve_is_measured_and_does_not_bias_the_offset(
     fit = fit_offset(dataclasses.replace(obs, images=encoded), shown.change_ns, shown.ids)
     assert abs(fit.gamma - 2.2) < 0.3, fit
     assert abs(fit.offset_ns - (4_000_000 - 1e9 / camera.fps / 2)) < 500_000, fit
+
+
+def test_blends_a_screen_sweep_would_bend_are_left_out(unknown_exposure_film):
+    """A change that takes `sweep_ns` to cross the marker (a screen's scan-out) is linear in
+    a frame's exposure only while the whole sweep lies inside it: the blends nearer 0 or 1
+    are dropped, and a sweep longer than the exposure leaves none (the code path; the
+    synthetic screen itself changes all at once)."""
+    _, obs, shown = unknown_exposure_film
+    whole = fit_offset(obs, shown.change_ns, shown.ids)
+    swept = fit_offset(obs, shown.change_ns, shown.ids, sweep_ns=8e6)
+    assert MIN_BLENDS <= swept.blends < whole.blends
+    assert abs(swept.offset_ns - whole.offset_ns) < 500_000
+    with pytest.raises(CalibrationError, match="whole sweep"):
+        fit_offset(obs, shown.change_ns, shown.ids, "tactile_right", sweep_ns=40e6)
 
 
 def test_a_config_without_the_camera_table_is_refused_unchanged(tmp_path):
