@@ -36,8 +36,7 @@ from shared.sync_markers import SYNC_DICTIONARY, SYNC_ID_MAX, MarkerSchedule, re
 
 REFERENCE = "sync"  # offsets are stored relative to this camera's
 DWELL_MS = (200.0, 300.0)  # long enough for >= 3 pure frames of each marker at 15 fps
-LEAD_S = 0.5  # the screen starts this long after the camera is streaming
-MAX_SECONDS = 55.0  # a marker id repeats after 60 s
+LEAD_S = 1.0  # the screen starts this long after the camera is opened
 DETECT_WIDTH = 320  # markers are detected at about this width
 BLEND_WIDTH = 160  # and blends measured at this one (area averaging keeps them linear)
 
@@ -195,6 +194,7 @@ def open_source(
         from shared.sync_markers import SyncScreen
 
         start_ns, schedule = screen_at
+        options = {"seed": zlib.crc32(camera.name.encode()) & 0xFFFF, "noise": 1.0}
         return SyntheticSource(
             camera.name,
             camera.width,
@@ -207,12 +207,8 @@ def open_source(
                 exposure_us=camera.exposure_us,
                 latency_ns=camera.synthetic_latency_ns,
                 realtime=False,  # frames as fast as they render, times one period apart
-                **{
-                    "seed": zlib.crc32(camera.name.encode()) & 0xFFFF,
-                    "noise": 1.0,
-                    **(synthetic or {}),
-                },
-            ),  # fmt: skip
+                **(options | (synthetic or {})),
+            ),
         )
     from device.sources import make_source
 
@@ -233,7 +229,7 @@ def film(
         source.set_frame_rate(camera.phase_fps)  # which sweeps a 60 Hz screen's refreshes
     result: dict[str, Shown | BaseException] = {}
 
-    def show() -> None:
+    def play() -> None:
         try:
             result["shown"] = screen.play(schedule, start_ns, clock)
         except BaseException as exc:  # noqa: BLE001 (handed to the filming thread)
@@ -242,7 +238,7 @@ def film(
     frames: list[Frame] = []
     source.open()
     try:
-        player = threading.Thread(target=show, name="calibration-screen", daemon=True)
+        player = threading.Thread(target=play, name="calibration-screen", daemon=True)
         player.start()
         end_ns = start_ns + schedule.end_ns + 200_000_000
         for frame in source.frames():

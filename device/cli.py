@@ -194,7 +194,11 @@ def calibrate_latency(
         [], "--camera", help="calibrate only this camera (repeatable; the sync camera always)"
     ),
     seconds: float = typer.Option(
-        30.0, "--seconds", min=3.0, max=55.0, help="how long each camera films the screen"
+        30.0,
+        "--seconds",
+        min=3.0,
+        max=55.0,  # a marker id repeats after 60 s
+        help="how long each camera films the screen",
     ),
     framebuffer: Path = typer.Option(
         Path("/dev/fb0"), "--framebuffer", help="the screen (not used with synthetic cameras)"
