@@ -105,6 +105,22 @@ def inertial_run(tmp_path_factory, vocabulary):
     return session, clip, _run_stage(session, vocabulary)
 
 
+@pytest.fixture(scope="module")
+def inertial_blank_run(tmp_path_factory, vocabulary):
+    """The inertial clip with the lens covered at 3.3-3.8 s, before ORB-SLAM3's inertial
+    initialisation has finished: it resets the inertial map there (about a third of the
+    frames tracked), while a monocular run relocalises after the blank."""
+    size = (480, 360)
+    session = tmp_path_factory.mktemp("slam_imu_blank") / "sessions" / "imu"
+    write_slam_config(session, SYNTHETIC_INTRINSICS, size)
+    path = ScenePath(period_s=4.0)
+    cam = fisheye_for(SYNTHETIC_INTRINSICS, size)
+    clip = write_slam_clip(session, cam, 360, blank=((200, 230),), path=path)
+    write_imu(session, path, clip.times[-1] + 0.1, camera_to_body(SlamSettings()))
+    write_episodes(session, clip, [(0, 359)])
+    return session, clip, _run_stage(session, vocabulary)
+
+
 @needs_orbslam3
 def test_tracks_a_rendered_clip_with_small_error(tracked_run):
     session, clip, detail = tracked_run
@@ -191,6 +207,26 @@ def test_a_run_that_disagrees_with_the_tag_is_run_again_and_the_closer_run_kept(
     assert kept.tag_rms_m == min(a.tag_rms_m for a in s.attempts) == s.tag_rms_m
     assert kept.tracked == s.tracked and all(a.tracked > 0 for a in s.attempts)
     assert any("ran 2 times" in n for n in s.notes), s.notes
+
+
+@needs_orbslam3
+def test_an_inertial_run_that_lost_its_map_is_replaced_by_a_monocular_one(inertial_blank_run):
+    session, clip, detail = inertial_blank_run
+    s = _summary(session)
+    modes = [a.mode for a in s.attempts]
+    assert modes[0] == "mono-inertial" and "mono" in modes, s.attempts
+    inertial = s.attempts[0]
+    assert inertial.tracked < 0.8 * s.fed_frames, s.attempts  # the reset lost the first map
+    # the monocular run tracked clearly more and agrees with the tag: kept, scaled by it
+    assert s.mode == "mono" and s.scale_source == "tag" and "mono," in detail, s.notes
+    kept = next(a for a in s.attempts if a.kept)
+    assert kept.mode == "mono" and kept.tracked >= inertial.tracked + 0.05 * s.fed_frames
+    assert any("mono-inertial tracked too little" in n for n in s.notes), s.notes
+    traj = read_trajectory(session / "derived" / SLAM_TRAJECTORY_CSV)
+    assert traj.tracked[~clip.blank].mean() > 0.85
+    rmse, path, _ = ate(np.where(traj.tracked[:, None, None], traj.T_wc, np.nan),
+                        clip.tag_frame_truth())  # fmt: skip
+    assert rmse < 0.05 * path, f"ATE {rmse:.3f} m over {path:.2f} m"
 
 
 @needs_orbslam3
