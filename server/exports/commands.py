@@ -44,10 +44,14 @@ def export(
         help="bimanual: the device or session id that is robot0 (default: "
         "the right gripper, UMI's rule)",
     ),
+    no_inpaint: bool = typer.Option(
+        False, "--no-inpaint", help="keep the ArUco tags in the GoPro images (UMI paints them over)"
+    ),
     data: Path | None = DataOpt,
 ) -> None:
     """Write a dataset from processed sessions (beside --out, then renamed into place)."""
     from server.exports.errors import ExportError
+    from server.exports.inpaint import not_inpainted
     from server.exports.run import export_sessions
     from server.exports.spec import ExportOptions
     from server.storage import DataRoot, StorageError
@@ -70,7 +74,13 @@ def export(
                 out,
                 episodes=episodes,
                 force=force,
-                options=ExportOptions(task=task, workers=workers, bimanual=bimanual, robot0=robot0),
+                options=ExportOptions(
+                    task=task,
+                    workers=workers,
+                    bimanual=bimanual,
+                    robot0=robot0,
+                    inpaint_tags=not no_inpaint,
+                ),  # fmt: skip
                 progress=lambda f, m: progress.update(bar, completed=f, description=m),
             )
         except ExportError as exc:
@@ -83,6 +93,8 @@ def export(
         typer.echo(f"robot0 {b['robot0_device']}, robot1 {b['robot1_device']}: {b['order']}")
     for line in result.provenance.left_out:
         typer.echo(f"left out: {line}")
+    for line in not_inpainted(result.provenance.tag_inpainting):
+        typer.echo(f"tags not inpainted: {line}")
     typer.echo(
         f"{result.path}: {stats.episodes} episodes, {stats.frames} frames, "
         f"{result.bytes / 1e6:.1f} MB; keys {', '.join(stats.keys)}"

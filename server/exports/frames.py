@@ -26,6 +26,7 @@ import numpy as np
 import simplejpeg
 
 from server.exports.errors import ExportError
+from server.exports.inpaint import BlockTags, block_tags, inpaint_frame
 from server.exports.plan import TACTILE, ExportEpisode, ExportPlan
 from server.pipeline.episodes import stream_times
 from shared.mcapio import ScanResult as _Scan
@@ -56,6 +57,7 @@ class ImageSettings:
     tactile_size: tuple[int, int]
     mask_gripper: bool = True
     mask_mirror: bool = False
+    inpaint_tags: bool = True  # UMI's tag inpainting (server/exports/inpaint.py)
 
 
 @dataclass(frozen=True)
@@ -76,6 +78,7 @@ class Block:
     fps: float
     spool: str
     tactile: dict[str, tuple[tuple[int, int], ...]]  # finger -> (offset, length) per frame
+    tags: BlockTags | None = None  # the ArUco tags detected in its frames, to inpaint
 
 
 @dataclass
@@ -114,8 +117,11 @@ def crop_resize(img: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     return cv2.resize(img[y0 : y0 + ih, x0 : x0 + cw], size, interpolation=cv2.INTER_AREA)
 
 
-def gopro_image(frame: av.VideoFrame, settings: ImageSettings) -> np.ndarray:
-    return crop_resize(mask(frame.to_ndarray(format="rgb24"), settings), settings.size)
+def gopro_image(
+    frame: av.VideoFrame, settings: ImageSettings, tags: BlockTags | None = None, row: int = 0
+) -> np.ndarray:
+    img = inpaint_frame(frame.to_ndarray(format="rgb24"), tags, row, settings.inpaint_tags)
+    return crop_resize(mask(img, settings), settings.size)
 
 
 def tactile_image(jpeg: bytes, size: tuple[int, int]) -> np.ndarray:
@@ -208,6 +214,7 @@ def episode_blocks(
                 fps=ch.fps,
                 spool=str(directory / f"{s.session_id}.tactile"),
                 tactile=tactile,
+                tags=block_tags(s.tags, e.frames[i:stop]),
             )
         )
         i = stop
@@ -241,7 +248,7 @@ def _decode_block(block: Block, settings: ImageSettings) -> Iterator[np.ndarray]
                 continue
             if got == 0 and t > block.start_s + half:
                 break
-            yield gopro_image(frame, settings)
+            yield gopro_image(frame, settings, block.tags, got)
             got += 1
             if got == block.count:
                 return

@@ -22,6 +22,7 @@ def settings_of(options: ExportOptions) -> ImageSettings:
         tactile_size=options.tactile_size,
         mask_gripper=options.mask_gripper,
         mask_mirror=options.mask_mirror,
+        inpaint_tags=options.inpaint_tags,
     )
 
 

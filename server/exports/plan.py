@@ -20,6 +20,7 @@ from pydantic import TypeAdapter, ValidationError
 from scipy.spatial.transform import Rotation
 
 from server.exports.errors import ExportError
+from server.exports.inpaint import SessionTags, read_tags
 from server.exports.spec import EpisodeChoice, ExportFormat, ExportOptions
 from server.pipeline import derived
 from server.pipeline import trajectory as camera_trajectory
@@ -55,6 +56,7 @@ class SessionInputs:
     filter: dict | None = None
     trajectory: Trajectory | None = None
     widths: tuple[np.ndarray, np.ndarray] | None = None  # detected (t_s, width_m)
+    tags: SessionTags | None = None  # the ArUco tags' corners, to inpaint
 
     @property
     def fps(self) -> float:
@@ -157,6 +159,7 @@ def load_session(session_dir: Path, needs: tuple[str, ...]) -> SessionInputs:
             inputs.filter = json.loads((d / derived.FILTER_JSON).read_bytes())
         if "gripper" in needs:
             inputs.widths = _detected_widths(d / derived.GRIPPER_WIDTH_NPZ)
+        inputs.tags = read_tags(d)
     except (OSError, ValueError, ValidationError, KeyError) as exc:
         raise ExportError(f"session {sid}: unreadable derived files: {exc}") from exc
     if not inputs.chapters:

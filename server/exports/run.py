@@ -19,6 +19,7 @@ from pathlib import Path
 
 from pydantic import BaseModel
 
+from server.exports import inpaint
 from server.exports.errors import ExportError
 from server.exports.plan import ExportPlan, SessionInputs, plan_export
 from server.exports.registry import get_format
@@ -59,6 +60,7 @@ class Provenance(BaseModel):
     options: ExportOptions
     stats: ExportStats
     bimanual: dict | None = None  # the pairing of two grippers (server/exports/bimanual.py)
+    tag_inpainting: dict | None = None  # per session (server/exports/inpaint.py)
 
 
 class ExportResult(BaseModel):
@@ -124,6 +126,7 @@ def make_provenance(plan: ExportPlan, which, options, stats) -> Provenance:
         options=options,
         stats=stats,
         bimanual=plan.bimanual,
+        tag_inpainting=inpaint.provenance(plan, options),
     )
 
 

@@ -34,6 +34,9 @@ class ExportOptions(BaseModel):
     )
     mask_gripper: bool = Field(True, description="black out the gripper as UMI does")
     mask_mirror: bool = Field(False, description="black out the side mirrors (UMI --no_mirror)")
+    inpaint_tags: bool = Field(
+        True, description="paint over the ArUco tags in the GoPro frames, as UMI does"
+    )
     workers: int = Field(0, ge=0, le=256, description="decode processes (0: one per CPU)")
     min_episode_frames: int = Field(
         24, ge=1, le=100_000, description="tracked runs shorter than this are dropped"

@@ -26,6 +26,7 @@ IMU_NPZ = "gopro_imu.npz"
 IMU_JSON = "gopro_imu.json"
 GRIPPER_WIDTH_NPZ = "gripper_width.npz"
 GRIPPER_WIDTH_JSON = "gripper_width.json"
+GRIPPER_TAGS_NPZ = "gripper_tags.npz"  # the markers' corners per frame, for inpainting
 SLAM_DIR = "slam"
 SLAM_TRAJECTORY_CSV = "slam/camera_trajectory.csv"  # UMI's columns, one row per GoPro frame
 SLAM_TRAJECTORY_TUM = "slam/camera_trajectory.tum"

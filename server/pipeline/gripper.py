@@ -20,6 +20,12 @@ the raw tag-to-tag distance (`calibrated: false` in the summary); with them it i
 linearly onto the gripper's own. Widths are interpolated over frames without a detection,
 and the detection rate is reported. Output: `derived/gripper_width.npz` (`t_s`, `width_m` raw
 with NaN where not detected, `width_interp_m`, `detected`) and `derived/gripper_width.json`.
+
+`derived/gripper_tags.npz` keeps, per detection of every marker with a configured size (as
+UMI's `tag_detection.pkl` does: the finger tags, and any other tag in view), `frame` (GoPro
+frame index across chapters, as the episode frame tables count them), `t_s`, `tag_id` and
+`corners` (4 x 2, float32, full-resolution pixels, ArUco's order): the exports inpaint the
+tags with them (`server/exports/inpaint.py`, docs/exports.md).
 """
 
 from __future__ import annotations
@@ -34,11 +40,12 @@ import numpy as np
 import yaml
 from pydantic import BaseModel
 
+from server.pipeline.derived import GRIPPER_TAGS_NPZ as TAGS_NPZ
 from server.pipeline.derived import GRIPPER_WIDTH_JSON as WIDTH_JSON
 from server.pipeline.derived import GRIPPER_WIDTH_NPZ as WIDTH_NPZ
-from server.pipeline.episodes import read_episodes
+from server.pipeline.episodes import nearest, read_episodes
 from server.pipeline.stage import Stage, StageContext, StageSkipped
-from server.pipeline.video import Chapter, iter_gray_frames, probe_chapters
+from server.pipeline.video import Chapter, frame_times, iter_gray_frames, probe_chapters
 from shared.manifest import write_atomic
 
 ARUCO_CONFIG = "aruco_config.yaml"
@@ -168,9 +175,12 @@ def marker_positions(
     config: GripperConfig,
     cam: Fisheye,
     detect_width: int = DETECT_WIDTH,
+    corners_out: dict[int, np.ndarray] | None = None,
 ) -> dict[int, np.ndarray]:
-    """Marker id -> tvec (m, camera frame) for every configured marker in the frame, found
-    on the frame downscaled to `detect_width` and refined at full resolution."""
+    """Marker id -> tvec (m, camera frame) for the finger markers in the frame, found on
+    the frame downscaled to `detect_width` and refined at full resolution. `corners_out`
+    receives id -> detected corners (4 x 2 full-resolution pixels) of every marker with a
+    configured size."""
     h, w = gray.shape
     scale = min(1.0, detect_width / w)
     if scale < 1:
@@ -183,10 +193,14 @@ def marker_positions(
         return out
     for marker_id, c in zip(ids.ravel().tolist(), corners, strict=True):
         size = config.size_of(marker_id)
-        if size is None or marker_id not in (config.left_id, config.right_id):
+        if size is None:
             continue
         # a detection at `scale` maps back to full-resolution pixel centres like this
         pts = (c.reshape(4, 2).astype(np.float64) + 0.5) / scale - 0.5
+        if corners_out is not None:
+            corners_out[marker_id] = pts
+        if marker_id not in (config.left_id, config.right_id):
+            continue
         norm = refine_corners(gray, pts, cam)
         tvec = None if norm is None else _pose(norm, size)
         if tvec is not None:
@@ -326,19 +340,64 @@ def width_of(tags: dict[int, np.ndarray], config: GripperConfig) -> tuple[float 
     return None, 0
 
 
+@dataclass
+class TagDetections:
+    """Every detected marker with a configured size, one row per detection."""
+
+    t_s: list[float]
+    tag_id: list[int]
+    corners: list[np.ndarray]  # 4 x 2 full-resolution pixels
+
+    def add(self, t_s: float, found: dict[int, np.ndarray]) -> None:
+        for marker_id, pts in sorted(found.items()):
+            self.t_s.append(t_s)
+            self.tag_id.append(marker_id)
+            self.corners.append(pts)
+
+
 def measure(
-    chapters: list[Chapter], config: GripperConfig, spans: list[tuple[float, float]] | None = None
+    chapters: list[Chapter],
+    config: GripperConfig,
+    spans: list[tuple[float, float]] | None = None,
+    tags: TagDetections | None = None,
 ) -> tuple[np.ndarray, ...]:
-    """(t_s, raw width m with NaN, fingers seen per frame) over every frame (in `spans`)."""
+    """(t_s, raw width m with NaN, fingers seen per frame) over every frame (in `spans`);
+    `tags` receives every sized marker's corners."""
     cam = fisheye_for(config.intrinsics, (chapters[0].width, chapters[0].height))
     detector = _detector(config)
     ts, widths, seen = [], [], []
     for frame in iter_gray_frames(chapters, spans=spans):
-        width, n = width_of(marker_positions(frame.gray, detector, config, cam), config)
+        found: dict[int, np.ndarray] = {}
+        width, n = width_of(
+            marker_positions(frame.gray, detector, config, cam, corners_out=found), config
+        )
         ts.append(frame.time_s)
         widths.append(np.nan if width is None else width)
         seen.append(n)
+        if tags is not None:
+            tags.add(frame.time_s, found)
     return np.asarray(ts), np.asarray(widths), np.asarray(seen, np.int8)
+
+
+def save_tags(
+    path: Path, tags: TagDetections, frames: tuple[np.ndarray, np.ndarray], fps: float
+) -> None:
+    """Write `derived/gripper_tags.npz`; `frames` is (video time, frame index) of the
+    session's frames, sorted by time, to number the detections."""
+    t = np.asarray(tags.t_s, np.float64)
+    times, index = frames
+    k = nearest(times, t) if len(times) else np.zeros(len(t), np.int64)
+    # a frame decoded at a span's edge that its episode's table does not hold is left out
+    keep = np.abs(times[k] - t) <= 0.5 / fps if len(times) else np.zeros(len(t), bool)
+    buf = io.BytesIO()
+    np.savez_compressed(
+        buf,
+        frame=index[k][keep].astype(np.int64) if len(times) else np.zeros(0, np.int64),
+        t_s=t[keep],
+        tag_id=np.asarray(tags.tag_id, np.int16)[keep],
+        corners=np.asarray(tags.corners, np.float32).reshape(-1, 4, 2)[keep],
+    )
+    write_atomic(path, buf.getvalue())
 
 
 def calibration(config: GripperConfig) -> tuple[GripperRange | None, str]:
@@ -419,11 +478,15 @@ def run_gripper(
     config: GripperConfig,
     derived: Path,
     spans: list[tuple[float, float]] | None = None,
+    frames: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> GripperSummary:
     """Widths of every GoPro frame, or of the frames in `spans` (video seconds: the
-    episodes), interpolated over the frames without a detection."""
+    episodes), interpolated over the frames without a detection; the markers' corners
+    numbered by `frames` ((video time, frame index), sorted; default: every frame of
+    the chapters)."""
     rng, source = calibration(config)
-    t, raw, seen = measure(chapters, config, spans)
+    tags = TagDetections([], [], [])
+    t, raw, seen = measure(chapters, config, spans, tags)
     width = calibrate(raw, rng)
     ok = np.isfinite(width)
     interp = np.interp(t, t[ok], width[ok]) if ok.any() else np.full_like(t, np.nan)
@@ -445,6 +508,10 @@ def run_gripper(
     np.savez(buf, t_s=t, width_m=width, width_interp_m=interp, detected=ok)
     derived.mkdir(parents=True, exist_ok=True)
     write_atomic(derived / WIDTH_NPZ, buf.getvalue())
+    if frames is None:
+        times = frame_times(chapters)
+        frames = (times, np.arange(len(times)))
+    save_tags(derived / TAGS_NPZ, tags, frames, chapters[0].fps)
     write_atomic(derived / WIDTH_JSON, summary.model_dump_json(indent=2).encode())
     return summary
 
@@ -470,24 +537,39 @@ def _inputs(ctx: StageContext) -> list[Path]:
     return [*ctx.gopro_files, *_config(ctx).files()]
 
 
+def _episode_frames(ctx: StageContext, records) -> tuple[np.ndarray, np.ndarray]:
+    """(video time, frame index) of the episodes' frames, from their frame tables."""
+    times, index = [np.zeros(0)], [np.zeros(0, np.int64)]
+    for r in records:
+        if r.frames_file is not None:
+            with np.load(ctx.derived / r.frames_file) as z:
+                times.append(z["gopro_t_s"])
+                index.append(z["gopro_frame"].astype(np.int64))
+    t, i = np.concatenate(times), np.concatenate(index)
+    order = np.argsort(t, kind="stable")
+    return t[order], i[order]
+
+
 def _run(ctx: StageContext) -> str:
     """Widths over the episodes' GoPro frames (the only frames a dataset uses)."""
-    spans = [(e.gopro_start_s, e.gopro_stop_s) for e in read_episodes(ctx.session_dir)]
+    records = read_episodes(ctx.session_dir)
+    spans = [(e.gopro_start_s, e.gopro_stop_s) for e in records]
     if not spans:
         raise StageSkipped("no episodes to measure")
     ctx.progress(0.0, "finger markers")
     try:
-        return describe(run_gripper(ctx.chapters, _config(ctx), ctx.derived, spans))
+        frames = _episode_frames(ctx, records)
+        return describe(run_gripper(ctx.chapters, _config(ctx), ctx.derived, spans, frames))
     except GripperError as exc:
         raise StageSkipped(str(exc)) from exc
 
 
 STAGE = Stage(
     name="gripper",
-    version=1,
+    version=2,  # 2: the markers' corners kept (gripper_tags.npz), for the exports' inpainting
     run=_run,
     inputs=_inputs,
-    outputs=(WIDTH_NPZ, WIDTH_JSON),
+    outputs=(WIDTH_NPZ, WIDTH_JSON, TAGS_NPZ),
     needs=("episodes",),
     description="gripper width from the finger markers, over the episodes' frames",
 )
