@@ -1,10 +1,11 @@
 """`--format lerobot`: a LeRobot v3.0 dataset folder.
 
 - `meta/info.json` (codebase_version v3.0), `meta/stats.json`, `meta/tasks.parquet`,
-  `meta/episodes/chunk-000/file-000.parquet`, `data/chunk-CCC/file-FFF.parquet`,
-  `videos/<camera key>/chunk-CCC/file-FFF.mp4` (H.264); data and video files roll over to
-  the next file (and chunk, every `chunks_size` files) past `data_files_size_in_mb` and
-  `video_files_size_in_mb`, at episode boundaries, by LeRobot 0.4's own rules;
+  `meta/episodes/chunk-CCC/file-FFF.parquet`, `data/chunk-CCC/file-FFF.parquet`,
+  `videos/<camera key>/chunk-CCC/file-FFF.mp4` (H.264); data, video and episode files roll
+  over to the next file (and chunk, every `chunks_size` files) past `data_files_size_in_mb`
+  (data, episodes) and `video_files_size_in_mb`, at episode boundaries, by LeRobot 0.4's
+  own rules;
 - `observation.state`: TCP position (3), rotation vector (3), gripper width (1), float32;
 - `action`: the next frame's state, absolute (the last frame repeats its own); UMI's
   relative-action convention (each action relative to the current TCP pose) is the
@@ -32,7 +33,8 @@ CODEBASE_VERSION = "v3.0"
 MB = 1024**2  # LeRobot's megabyte (lerobot.datasets.utils.get_file_size_in_mb)
 DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
-EPISODES_PATH = "meta/episodes/chunk-000/file-000.parquet"
+EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+EPISODES_BUFFER = 10  # LeRobot's metadata_buffer_size: episode rows written 10 at a time
 CAMERA_KEYS = {
     "gopro": "observation.images.gopro",
     "tactile_left": "observation.images.tactile_left",
@@ -287,14 +289,61 @@ def _episode_row(index: int, length: int, start: int, task: str) -> dict:
     }
 
 
-def _write_meta(root: Path, plan, rows, task, feats, stats, fps, options) -> None:
-    import pandas as pd
+def write_episodes(root: Path, rows: list[dict], options: ExportOptions) -> None:
+    """`meta/episodes/`, as LeRobot's `_save_episode_metadata` writes it: rows go to the
+    current file's ParquetWriter 10 at a time; before each episode after the first, once
+    the current file exists on disk, when its size plus its size per episode (LeRobot's
+    average: the size over the previous episode's index) times the new episode's length
+    (frames) reaches `data_files_size_in_mb`, the buffered rows go to the current file and
+    the episode starts the next one. Sets each row's `meta/episodes/chunk_index` and
+    `file_index`."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
+    where, writer, buffer = (0, 0), None, []
+
+    def path() -> Path:
+        return root / EPISODES_PATH.format(chunk_index=where[0], file_index=where[1])
+
+    def flush() -> None:
+        nonlocal writer
+        if buffer:
+            table = pa.Table.from_pylist(buffer)
+            if writer is None:
+                path().parent.mkdir(parents=True, exist_ok=True)
+                writer = pq.ParquetWriter(
+                    path(), schema=table.schema, compression="snappy", use_dictionary=True
+                )
+            writer.write_table(table)
+            buffer.clear()
+
+    try:
+        for i, row in enumerate(rows):
+            if i > 0 and path().exists():
+                size = path().stat().st_size / MB
+                previous = rows[i - 1]["episode_index"]
+                per_episode = size / previous if previous > 0 else 0.0
+                if size + per_episode * row["length"] >= options.data_files_size_in_mb:
+                    flush()
+                    if writer is not None:
+                        writer.close()
+                    writer = None
+                    where = next_file(*where, options.chunks_size)
+            row["meta/episodes/chunk_index"], row["meta/episodes/file_index"] = where
+            buffer.append(row)
+            if len(buffer) >= EPISODES_BUFFER:
+                flush()
+        flush()
+    finally:
+        if writer is not None:
+            writer.close()
+
+
+def _write_meta(root: Path, plan, rows, task, feats, stats, fps, options) -> None:
+    import pandas as pd
+
     meta = root / "meta"
-    (meta / "episodes" / "chunk-000").mkdir(parents=True, exist_ok=True)
-    pq.write_table(pa.Table.from_pylist(rows), root / EPISODES_PATH)
+    write_episodes(root, rows, options)
     pd.DataFrame({"task_index": [0]}, index=[task]).to_parquet(meta / "tasks.parquet")
     info = {
         "codebase_version": CODEBASE_VERSION,

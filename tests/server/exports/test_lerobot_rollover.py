@@ -1,7 +1,8 @@
 """LeRobot's file rollover: with tiny `data_files_size_in_mb` / `video_files_size_in_mb` and
 two files per chunk, every episode past the first opens a new data and video file (a new
 chunk every second file), and meta/episodes points each episode to its file and its time
-span in it; LeRobot's own loader then reads every frame (with .venv-lerobot)."""
+span in it; LeRobot's own loader then reads every frame (with .venv-lerobot). With more than
+ten episodes (the session given four times) meta/episodes rolls over too."""
 
 from __future__ import annotations
 
@@ -15,7 +16,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from server.exports.lerobot import CAMERA_KEYS, DATA_PATH, VIDEO_PATH
+from server.exports.lerobot import CAMERA_KEYS, DATA_PATH, EPISODES_PATH, VIDEO_PATH
 from server.exports.run import export_sessions
 
 from .conftest import OPTIONS
@@ -89,15 +90,7 @@ def test_the_default_limits_keep_one_file(exports):
 @pytest.mark.skipif(not HAVE_LEROBOT, reason="no .venv-lerobot (make test-export)")
 def test_lerobot_reads_every_frame_across_files(rolled):
     root, eps = rolled
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "HF_DATASETS_OFFLINE": "1",
-           "HF_HOME": str(root.parent / "hf-home")}  # fmt: skip
-    run = subprocess.run(
-        [str(LEROBOT_PYTHON), str(Path(__file__).with_name("lerobot_read.py")), str(root),
-         "--every-frame"],
-        capture_output=True, text=True, timeout=600, env=env,
-    )  # fmt: skip
-    assert run.returncode == 0, run.stderr[-3000:]
-    got = json.loads(run.stdout.strip().splitlines()[-1])
+    got = _read_with_lerobot(root, "--every-frame")
     n = sum(e["length"] for e in eps)
     assert (got["frames"], got["episodes"]) == (n, 3)
     expect = [[e["episode_index"], k] for e in eps for k in range(e["length"])]
@@ -114,3 +107,40 @@ def test_lerobot_reads_every_frame_across_files(rolled):
         with av.open(str(video)) as c:
             means += [f.to_ndarray(format="rgb24").mean() / 255.0 for f in c.decode(video=0)]
     assert np.allclose(got["gopro_means"], means, atol=2e-3)
+
+
+def _read_with_lerobot(root: Path, *args: str) -> dict:
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "HF_DATASETS_OFFLINE": "1",
+           "HF_HOME": str(root.parent / "hf-home")}  # fmt: skip
+    run = subprocess.run(
+        [str(LEROBOT_PYTHON), str(Path(__file__).with_name("lerobot_read.py")), str(root), *args],
+        capture_output=True, text=True, timeout=600, env=env,
+    )  # fmt: skip
+    assert run.returncode == 0, run.stderr[-3000:]
+    return json.loads(run.stdout.strip().splitlines()[-1])
+
+
+@pytest.mark.skipif(not HAVE_LEROBOT, reason="no .venv-lerobot (make test-export)")
+def test_lerobot_reads_episode_metadata_across_files(processed, tmp_path):
+    """12 episodes, one file per chunk: meta/episodes holds 10 rows in chunk 0 (LeRobot
+    checks a file's size only once its first 10 rows are written) and 2 in chunk 1."""
+    root = tmp_path / "lr"
+    options = TINY.model_copy(update={"chunks_size": 1})
+    export_sessions([processed.session_dir] * 4, "lerobot", root, episodes="all", options=options)
+    files = {(c, 0): root / EPISODES_PATH.format(chunk_index=c, file_index=0) for c in (0, 1)}
+    assert sorted((root / "meta" / "episodes").rglob("*.parquet")) == sorted(files.values())
+    rows = []
+    for (chunk, file), path in files.items():
+        part = pq.read_table(path).to_pylist()
+        assert {(r["meta/episodes/chunk_index"], r["meta/episodes/file_index"]) for r in part} == {
+            (chunk, file)
+        }
+        rows += part
+    assert [len(pq.read_table(p)) for p in files.values()] == [10, 2]
+    assert [r["episode_index"] for r in rows] == list(range(12))
+    assert [(r["data/chunk_index"], r["data/file_index"]) for r in rows] == [
+        (i, 0) for i in range(12)
+    ]
+    got = _read_with_lerobot(root)
+    assert (got["frames"], got["episodes"]) == (sum(r["length"] for r in rows), 12)
+    assert got["last"] == [11, rows[-1]["length"] - 1]

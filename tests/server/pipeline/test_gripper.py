@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from server.pipeline.gripper import (
+    TAGS_NPZ,
     WIDTH_JSON,
     WIDTH_NPZ,
     GripperError,
@@ -72,6 +73,14 @@ def test_width_detected_calibrated_and_interpolated(config_dir, tmp_path):
     # missing frames filled by interpolation between their neighbours
     assert np.abs(data["width_interp_m"] - truth).max() < 0.0015
     assert json.loads((derived / WIDTH_JSON).read_text())["frames"] == 24
+    # every marker seen, per frame index, for the exports' inpainting: none in 14 and 15
+    with np.load(derived / TAGS_NPZ) as tags:
+        frame, ids, corners = tags["frame"], tags["tag_id"], tags["corners"]
+    counts = np.bincount(frame, minlength=24)
+    assert counts[[5, 6, 14, 15]].tolist() == [1, 1, 0, 0]
+    assert (np.delete(counts, [5, 6, 14, 15]) == 2).all()
+    assert set(ids[frame == 5]) == {1} and set(ids[frame == 6]) == {0}
+    assert corners.shape == (42, 4, 2) and np.ptp(corners[:, :, 0], axis=1).min() > 10
 
 
 def test_config_found_under_the_data_root(config_dir, tmp_path):
