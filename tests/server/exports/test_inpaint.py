@@ -5,14 +5,16 @@ before the corners were kept still exports, and says its tags were not inpainted
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 
 import av
 import cv2
 import numpy as np
 import pytest
 
-from server.exports.inpaint import NOT_KEPT, inpaint_tag
-from server.exports.run import export_sessions
+from server.exports.inpaint import NOT_KEPT, SessionTags, block_tags, inpaint_tag
+from server.exports.run import export_sessions, provenance_path
 from server.pipeline.derived import GRIPPER_TAGS_NPZ, episode_frames_file
 from synth.processed_session import copy_processed_session
 from synth.tagged_session import SIZE, build_tagged_session
@@ -58,10 +60,12 @@ def _ids_seen(images: np.ndarray) -> list[set[int]]:
 def _quad_std(images: np.ndarray, tags: dict, first_frame: int) -> np.ndarray:
     """Per detection: the grey levels' spread inside the tag's quadrilateral, exported."""
     out = []
+    scale = images.shape[1] / SIZE[1]  # the export's side over the crop's
     for frame, corners in zip(tags["frame"], tags["corners"], strict=True):
         img = cv2.cvtColor(images[frame - first_frame], cv2.COLOR_RGB2GRAY)
         inside = np.zeros(img.shape, np.uint8)
-        cv2.fillPoly(inside, [np.round(corners - [CROP_X, 0]).astype(np.int32)], 1)
+        quad = (corners - [CROP_X, 0] + 0.5) * scale - 0.5
+        cv2.fillPoly(inside, [np.round(quad).astype(np.int32)], 1)
         out.append(img[inside.astype(bool)].std())
     return np.asarray(out)
 
@@ -139,12 +143,21 @@ def test_outside_the_tags_the_image_is_unchanged(images, kept, tags):
     assert session["inpainted"] is False
 
 
-def test_a_session_processed_before_the_corners_were_kept_still_exports(tagged, tmp_path):
+def test_a_session_processed_before_the_corners_were_kept_still_exports(tagged, tags, tmp_path):
     old = copy_processed_session(tagged, tmp_path / "root")
     (old.derived / GRIPPER_TAGS_NPZ).unlink()
-    result = export_sessions([old.session_dir], "umi", tmp_path / "d.zarr.zip", options=FULL)
-    assert all(seen == {0, 1} for seen in _ids_seen(_umi_images(result.path)))
-    record = json.loads(result.provenance_path.read_text())["tag_inpainting"]
+    out = tmp_path / "d.zarr.zip"
+    run = subprocess.run(
+        [sys.executable, "-m", "server.cli", "export", "--data", str(tmp_path / "root"),
+         "--format", "umi", "--workers", "2", "--out", str(out), old.session_id],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert f"tags not inpainted: {old.session_id}: no derived/{GRIPPER_TAGS_NPZ}" in run.stdout
+    images = _umi_images(out)  # 224x224 (the CLI's default): the tags' cells are 3 px
+    assert images.shape[1:] == (224, 224, 3)
+    assert _quad_std(images, tags, int(tags["frame"][0])).min() > 30  # still there
+    record = json.loads(provenance_path(out).read_text())["tag_inpainting"]
     assert record["enabled"] is True
     assert record["sessions"] == {old.session_id: {"inpainted": False, "reason": NOT_KEPT}}
 
@@ -161,3 +174,12 @@ def test_inpaint_tag_fills_the_grown_quad_with_its_outlines_median():
     cv2.fillPoly(grown, [np.array([[46, 36], [74, 36], [74, 64], [46, 64]], np.int32)], 1)
     assert (img[grown == 1] == (10, 200, 30)).all()  # the median of the outline
     assert np.array_equal(img[grown == 0], before[grown == 0])
+
+
+def test_a_blocks_tags_are_those_of_its_frames_by_row():
+    corners = np.arange(5 * 8, dtype=np.float32).reshape(5, 4, 2)
+    tags = SessionTags(np.array([9, 10, 10, 11, 13]), np.array([0, 0, 1, 0, 1]), corners)
+    rows, got = block_tags(tags, np.arange(10, 14))
+    assert rows.tolist() == [0, 0, 1, 3]
+    assert np.array_equal(got, corners[1:])
+    assert block_tags(None, np.arange(10, 14)) is None
