@@ -1,18 +1,25 @@
 """Alignment benchmark (issue 4): accuracy over seeded synthetic sessions, and marker
 detection throughput against PyAV decode alone of the same 2704x2028 59.94 fps clip.
 
-    python -m bench.bench_sync [--quick] [--skip-throughput] [--skip-accuracy]
+    python -m bench.bench_sync [--quick] [--skip-throughput] [--skip-accuracy] [--memory]
 
 Accuracy: sessions of 1 to 30 minutes, GoPro clock drifting by up to +-100 ppm, sync phases
 at the start and end (rendered densely; the stretch between is skipped, the clip has a
 timestamp gap there). Per session, the error is the largest |aligned - true| session time
 over every GoPro frame of the session; reported as median and worst over the seeds.
+
+Memory (`--memory`): the sync stage's peak memory on sessions whose GoPro clip and sync
+camera show markers throughout, at two lengths, each run in a fresh process.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import resource
 import statistics
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -200,6 +207,67 @@ def hard_table(seeds: int, dither_fps: float | None) -> None:
         summarize(f"card's conditions, {what}, + timing field", errors[True])
 
 
+MEMORY_PHASES_S = (15.0, 60.0)  # s of markers per phase; two phases, nothing between
+
+
+def memory(phases_s: tuple[float, ...] = MEMORY_PHASES_S) -> None:
+    """Peak memory of `run_sync` on sessions that show markers throughout (two phases of
+    `phase_s`, only they rendered), in a fresh process each: the growth of the peak RSS
+    over the RSS after the imports, and (a second process) tracemalloc's peak."""
+    with tempfile.TemporaryDirectory() as tmp:
+        for phase_s in phases_s:
+            spec = SessionSpec(
+                seed=7,
+                duration_s=2 * phase_s + 20,
+                phase_s=phase_s,
+                gopro_size=(640, 480),
+                pi_size=(640, 480),
+                tactile=False,
+                dense_only_in_phases=True,
+            )
+            session = generate_session(Path(tmp) / f"m{phase_s:g}", spec)
+            got = {mode: _measure(session.session_dir, mode) for mode in ("rss", "traced")}
+            rss = got["rss"]
+            print(
+                f"  {2 * phase_s:.0f} s of markers ({rss['gopro_frames']} GoPro + "
+                f"{rss['sync_frames']} sync-camera frames): peak RSS {rss['peak_mb']:.0f} MB, "
+                f"{rss['peak_mb'] - rss['base_mb']:.0f} MB over the {rss['base_mb']:.0f} MB after "
+                f"imports; tracemalloc peak {got['traced']['traced_mb']:.1f} MB; "
+                f"{rss['seconds']:.0f} s",
+                flush=True,
+            )
+
+
+def _measure(session_dir: Path, mode: str) -> dict:
+    code = (
+        f"from bench.bench_sync import memory_child; memory_child({str(session_dir)!r}, {mode!r})"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], check=True, capture_output=True, text=True
+    ).stdout
+    return json.loads(out.splitlines()[-1])
+
+
+def memory_child(session_dir: str, mode: str) -> None:
+    """One `run_sync` in this process; prints its memory figures as one JSON line."""
+    import tracemalloc
+
+    def rss_mb() -> float:
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB on Linux
+
+    base = rss_mb()
+    if mode == "traced":
+        tracemalloc.start()
+    t0 = time.perf_counter()
+    result = run_sync(Path(session_dir))
+    seconds = time.perf_counter() - t0
+    traced = tracemalloc.get_traced_memory()[1] / 2**20 if mode == "traced" else None
+    print(json.dumps({
+        "base_mb": base, "peak_mb": rss_mb(), "traced_mb": traced, "seconds": seconds,
+        "gopro_frames": result.gopro.frames, "sync_frames": result.sync_camera.frames,
+    }))  # fmt: skip
+
+
 def summarize(name: str, errors: list[float]) -> None:
     finite = [e for e in errors if np.isfinite(e)]
     refused = len(errors) - len(finite)
@@ -225,6 +293,9 @@ def main(argv: list[str] | None = None) -> None:
         help="only this sync-camera rate during sync phases in the card's-conditions table",
     )
     ap.add_argument(
+        "--memory", action="store_true", help="also: the sync stage's peak memory, two lengths"
+    )
+    ap.add_argument(
         "--refresh",
         action="store_true",
         help="also: changes drawn on a 60 Hz display refresh, sync camera at 30 vs 27 fps",
@@ -247,6 +318,9 @@ def main(argv: list[str] | None = None) -> None:
             print(f"accuracy, display refresh 60 Hz, sync camera {fps:.0f} fps, 15 s phases:")
             errors = accuracy(15.0, 4, durations=(300,), display_hz=60.0, pi_fps=fps)[False]
             summarize(f"60 Hz display, {fps:.0f} fps sync camera", errors)
+    if args.memory:
+        print("memory, markers throughout (GoPro 640x480 59.94 fps, sync camera 640x480 30 fps):")
+        memory()
     if not args.skip_throughput:
         print("throughput:")
         throughput(4.0 if args.quick else 10.0)

@@ -204,18 +204,20 @@ def run_sync(session_dir: Path, use_field: bool = False) -> SyncResult:
         raise SyncError("no GoPro video under raw/gopro: nothing to align")
     chapters = probe_chapters(paths)
     gp_exposure = gopro_exposure_s(chapters)
-    pi_frames = detect_sync_camera(raw, SYNC_IMAGE)
+    work = derived_dir(session_dir)  # the thumbnails spill here (unlinked files)
+    work.mkdir(parents=True, exist_ok=True)
+    pi_frames = detect_sync_camera(raw, SYNC_IMAGE, spill_dir=work)
     if len(pi_frames.ids) == 0:
         raise SyncError(f"no sync camera frames ({SYNC_IMAGE}) in the session")
     # the aligner's frame time is the start of the exposure of the frame's middle row
     stream = sync_stream(manifest)
     shift_ns = stream.mid_exposure_offset_ns() - (stream.exposure_us or 0) * 500
     pi_frames = replace(pi_frames, times=pi_frames.times + shift_ns)
-    gp_frames = detect_gopro(chapters)
+    gp_frames = detect_gopro(chapters, spill_dir=work)
     end_s = chapters[-1].start_s + chapters[-1].duration_s
     result = align(pi_frames, gp_frames, pi_exposure, gp_exposure, end_s, use_field)
     result.gopro_files = [p.name for p in paths]
-    save_model(derived_dir(session_dir) / SYNC_JSON, result)
+    save_model(work / SYNC_JSON, result)
     return result
 
 

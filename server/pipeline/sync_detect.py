@@ -7,13 +7,18 @@ trusting the id, see `sync_exposure`). GoPro
 frames are detected on a downscaled luma plane (ids need no sub-pixel corners) in worker
 threads while the decoder runs, so detection keeps up with decode; a keyframe scan first
 finds the sync phases so that only they are decoded densely, and of those frames a small
-thumbnail is kept, from which `sync_exposure` measures blends.
+thumbnail is kept, from which `sync_exposure` measures blends. The thumbnails go to an
+unlinked temporary file (`ThumbStore`), not memory: a clip that shows markers for 30
+minutes has ~2 GB of them, and the stage's memory stays bounded whatever the dense span.
 """
 
 from __future__ import annotations
 
+import os
+import tempfile
 import threading
 from collections import deque
+from collections.abc import Iterator, Mapping
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -32,15 +37,55 @@ SYNC_CAMERA_WIDTH = 640  # the sync camera (640x480) is detected at full size
 THUMB_WIDTH = 160  # px: kept per densely decoded frame to measure blends and the field
 
 
+class ThumbStore(Mapping[int, np.ndarray]):
+    """Thumbnails by frame index (all of one shape), in an unlinked temporary file under
+    `folder` (None: the system's): each is written once, in any order, and read back with
+    `pread` on each access, so they live in the page cache, not in the process."""
+
+    def __init__(self, folder: Path | None = None) -> None:
+        self._file = tempfile.TemporaryFile(dir=folder)  # gone when closed or collected
+        self._slots: dict[int, int] = {}  # frame index -> slot in the file
+        self._shape: tuple[int, ...] | None = None
+
+    def add(self, index: int, thumb: np.ndarray) -> None:
+        if self._shape is None:
+            self._shape = thumb.shape
+        elif thumb.shape != self._shape:
+            raise ValueError(f"thumbnail {index} is {thumb.shape}, the others {self._shape}")
+        slot = self._slots.setdefault(index, len(self._slots))
+        data = np.ascontiguousarray(thumb, np.uint8).tobytes()
+        os.pwrite(self._file.fileno(), data, slot * len(data))
+
+    def renumber(self, index: Mapping[int, int]) -> None:
+        """Frame `i` is now called `index[i]`."""
+        self._slots = {index[i]: slot for i, slot in self._slots.items()}
+
+    def __getitem__(self, index: int) -> np.ndarray:
+        slot = self._slots[index]
+        assert self._shape is not None
+        size = int(np.prod(self._shape))
+        data = os.pread(self._file.fileno(), size, slot * size)
+        return np.frombuffer(data, np.uint8).reshape(self._shape)
+
+    def __contains__(self, index: object) -> bool:
+        return index in self._slots
+
+    def __iter__(self) -> Iterator[int]:
+        return iter(self._slots)
+
+    def __len__(self) -> int:
+        return len(self._slots)
+
+
 @dataclass(frozen=True)
 class FrameIds:
     """Per frame: its time and the marker id it shows (NO_ID when none)."""
 
     times: np.ndarray  # int64 ns (sync camera, session clock) or float64 s (GoPro video time)
     ids: np.ndarray  # int32
-    # small images for blend fractions, by frame index: an (n, h, w) uint8 array, or a dict
-    # holding only the frames detected densely (the sync camera's)
-    thumbs: np.ndarray | dict[int, np.ndarray] | None = None
+    # small images for blend fractions, by frame index, of the frames detected densely
+    # (a ThumbStore from detection)
+    thumbs: Mapping[int, np.ndarray] | None = None
     # the marker's four corners in thumbnail pixels (ArUco order), of the frames that showed one
     corners: dict[int, np.ndarray] | None = None
 
@@ -93,21 +138,21 @@ class _SparseScan:
     frames before it (a missed probe may have been a blend at the phase's start) and every
     frame after, until `every` frames in a row show none."""
 
-    def __init__(self, every: int) -> None:
+    def __init__(self, every: int, spill_dir: Path | None) -> None:
         self.every = every
         self.detector = make_detector()
         self.buffer: deque[int] = deque(maxlen=2 * every)  # indices of undetected frames
         self.misses = every  # start sparse
         self.ids: list[int] = []
         self.jpegs: dict[int, bytes] = {}
-        self.thumbs: dict[int, np.ndarray] = {}
+        self.thumbs = ThumbStore(spill_dir)
         self.corners: dict[int, np.ndarray] = {}
 
     def _id(self, jpeg: bytes, index: int) -> int:
         gray = downscale(
             simplejpeg.decode_jpeg(jpeg, colorspace="GRAY")[:, :, 0], SYNC_CAMERA_WIDTH
         )
-        self.thumbs[index] = thumbnail(gray)
+        self.thumbs.add(index, thumbnail(gray))
         marker, corners = detect_marker(self.detector, gray)
         if corners is not None:
             self.corners[index] = corners * (THUMB_WIDTH / gray.shape[1])
@@ -137,10 +182,13 @@ class _SparseScan:
             del self.jpegs[k]
 
 
-def detect_sync_camera(raw_dir: Path, topic: str, scan_every: int = 8) -> FrameIds:
+def detect_sync_camera(
+    raw_dir: Path, topic: str, scan_every: int = 8, spill_dir: Path | None = None
+) -> FrameIds:
     """Ids of the sync camera's frames in capture-time order (every frame's time; frames
-    away from the sync phases are probed only every `scan_every`-th and get NO_ID)."""
-    scan = _SparseScan(max(1, scan_every))
+    away from the sync phases are probed only every `scan_every`-th and get NO_ID).
+    The thumbnails go to a `ThumbStore` under `spill_dir`."""
+    scan = _SparseScan(max(1, scan_every), spill_dir)
     times = []
     for frame in read_session_images(raw_dir, topic):
         times.append(frame.log_time_ns)
@@ -148,10 +196,13 @@ def detect_sync_camera(raw_dir: Path, topic: str, scan_every: int = 8) -> FrameI
     order = np.argsort(np.asarray(times, np.int64), kind="stable")
     rank = np.empty_like(order)
     rank[order] = np.arange(len(order))
-    thumbs = {int(rank[i]): t for i, t in scan.thumbs.items()}
+    scan.thumbs.renumber({i: int(rank[i]) for i in scan.thumbs})
     corners = {int(rank[i]): c for i, c in scan.corners.items()}
     return FrameIds(
-        np.asarray(times, np.int64)[order], np.asarray(scan.ids, np.int32)[order], thumbs, corners
+        np.asarray(times, np.int64)[order],
+        np.asarray(scan.ids, np.int32)[order],
+        scan.thumbs,
+        corners,
     )
 
 
@@ -160,9 +211,11 @@ def thumbnail(gray: np.ndarray) -> np.ndarray:
     return cv2.resize(gray, (THUMB_WIDTH, round(h * THUMB_WIDTH / w)), interpolation=cv2.INTER_AREA)
 
 
-def _detect_frames(frames, width: int, workers: int, thumbs: bool = False) -> FrameIds:
+def _detect_frames(
+    frames, width: int, workers: int, thumbs: bool = False, spill_dir: Path | None = None
+) -> FrameIds:
     """Ids of the given GrayFrames; detection overlaps decoding in `workers` threads.
-    With `thumbs`, a `thumbnail` of every frame is kept too."""
+    With `thumbs`, a `thumbnail` of every frame is kept too (in a `ThumbStore`)."""
     local = threading.local()
 
     def work(gray: np.ndarray) -> tuple[int, np.ndarray | None, np.ndarray | None]:
@@ -175,19 +228,33 @@ def _detect_frames(frames, width: int, workers: int, thumbs: bool = False) -> Fr
         return marker, thumbnail(small) if thumbs else None, corners
 
     times: list[float] = []
-    out: list[tuple[int, np.ndarray | None, np.ndarray | None]] = []
+    ids: list[int] = []
+    corners: dict[int, np.ndarray] = {}
+    store = ThumbStore(spill_dir) if thumbs else None
+
+    def take(result: tuple[int, np.ndarray | None, np.ndarray | None]) -> None:
+        marker, thumb, c = result
+        if store is not None and thumb is not None:
+            store.add(len(ids), thumb)
+        if c is not None:
+            corners[len(ids)] = c
+        ids.append(marker)
+
     pending: deque = deque()
     with ThreadPoolExecutor(workers) as pool:
         for frame in frames:
             while len(pending) >= 2 * workers:
-                out.append(pending.popleft().result())
+                take(pending.popleft().result())
             pending.append(pool.submit(work, frame.gray))
             times.append(frame.time_s)
-        out.extend(f.result() for f in pending)
-    ids = np.asarray([i for i, _, _ in out], np.int32)
-    kept = np.stack([t for _, t, _ in out]) if thumbs and out else None
-    corners = {k: c for k, (_, _, c) in enumerate(out) if c is not None} if thumbs else None
-    return FrameIds(np.asarray(times, np.float64), ids, kept, corners)
+        while pending:
+            take(pending.popleft().result())
+    return FrameIds(
+        np.asarray(times, np.float64),
+        np.asarray(ids, np.int32),
+        store if store is not None and len(store) else None,
+        corners if thumbs else None,
+    )
 
 
 def marker_spans(keys: FrameIds) -> list[tuple[float, float]]:
@@ -206,15 +273,21 @@ def marker_spans(keys: FrameIds) -> list[tuple[float, float]]:
 
 
 def detect_gopro(
-    chapters: list[Chapter], width: int = DETECT_WIDTH, workers: int = 2, scan: bool = True
+    chapters: list[Chapter],
+    width: int = DETECT_WIDTH,
+    workers: int = 2,
+    scan: bool = True,
+    spill_dir: Path | None = None,
 ) -> FrameIds:
     """Ids in the GoPro frames. With `scan`, the keyframes are decoded first and only the
     stretches around keyframes that show a marker are decoded densely (the sync phases);
-    frames left out carry no marker information, like missed detections."""
+    frames left out carry no marker information, like missed detections. The dense
+    frames' thumbnails go to a `ThumbStore` under `spill_dir`."""
     if not scan:
         return _detect_frames(iter_gray_frames(chapters), width, workers)
     keys = _detect_frames(iter_gray_frames(chapters, keyframes_only=True), width, workers)
     spans = marker_spans(keys)
     if not spans:
         return keys
-    return _detect_frames(iter_gray_frames(chapters, spans=spans), width, workers, thumbs=True)
+    dense = iter_gray_frames(chapters, spans=spans)
+    return _detect_frames(dense, width, workers, thumbs=True, spill_dir=spill_dir)

@@ -122,7 +122,7 @@ def blend_changes(
         raise ValueError("blend brackets need the frames' thumbnails")
     ids, t, th = frames.ids, frames.times, frames.thumbs
     n_frames = len(ids)
-    has = (lambda j: j in th) if isinstance(th, dict) else (lambda j: 0 <= j < n_frames)
+    has = th.__contains__  # the frames decoded densely
     use_field = bool(readings.fraction) and exposure_max_s <= pulse_s * 1.01  # a 59.94 fps frame
     period = float(np.median(np.diff(t))) if n_frames > 2 else pulse_s
     after = int(np.ceil(pulse_s / period)) + 1 if period > 0 else 0

@@ -13,6 +13,7 @@ view) give nothing here and the aligner uses the marker's blends alone.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import cv2
@@ -114,14 +115,16 @@ def _light(code, knots: np.ndarray):
     return np.clip(PchipInterpolator(knots, RAMP_LEVELS, extrapolate=True)(code), 0, 1)
 
 
-def read_field(thumbs, corners: dict[int, np.ndarray] | None) -> FieldReadings:
-    """Field fractions of every thumbnail near a detected marker (see the module's doc)."""
+def read_field(
+    thumbs: Mapping[int, np.ndarray] | None, corners: dict[int, np.ndarray] | None
+) -> FieldReadings:
+    """Field fractions of every thumbnail (by frame index) near a detected marker (see the
+    module's doc)."""
     if thumbs is None or not corners:
         return NO_FIELD
     keys = sorted(corners)
-    indices = thumbs.keys() if isinstance(thumbs, dict) else range(len(thumbs))
     fraction, knots, used = {}, {}, {}
-    for j in indices:
+    for j in thumbs:
         k = int(np.searchsorted(keys, j))
         near = [keys[i] for i in (k - 1, k) if 0 <= i < len(keys)]
         c = min(near, key=lambda i: abs(i - j))

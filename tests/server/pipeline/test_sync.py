@@ -18,7 +18,7 @@ from server.pipeline.sync import (
     refresh_lock_warnings,
     run_sync,
 )
-from server.pipeline.sync_detect import FrameIds, detect_gopro, detect_sync_camera
+from server.pipeline.sync_detect import FrameIds, ThumbStore, detect_gopro, detect_sync_camera
 from server.pipeline.sync_exposure import FRACTION_SD, blend_changes
 from server.pipeline.sync_field import read_field
 from server.pipeline.sync_fit import Mapping, Matches
@@ -293,6 +293,22 @@ def test_card_conditions_untagged_gopro_exposure_from_blends(tmp_path):
     )
 
 
+def test_thumb_store_keeps_thumbnails_in_an_unlinked_file(tmp_path):
+    rng = np.random.default_rng(0)
+    images = {i: rng.integers(0, 256, (12, 16), dtype=np.uint8) for i in (5, 2, 9)}
+    store = ThumbStore(tmp_path)
+    for i, image in images.items():
+        store.add(i, image)
+    assert list(tmp_path.iterdir()) == []  # nothing left behind, even after a crash
+    assert sorted(store) == [2, 5, 9] and 2 in store and 7 not in store and len(store) == 3
+    assert all(np.array_equal(store[i], image) for i, image in images.items())
+    store.renumber({5: 0, 2: 1, 9: 2})
+    assert np.array_equal(store[0], images[5]) and np.array_equal(store[2], images[9])
+    assert 5 not in store
+    with pytest.raises(ValueError, match="thumbnail 3 is"):
+        store.add(3, np.zeros((4, 4), np.uint8))
+
+
 def _blocks(blend: bool) -> FrameIds:
     """60 fps frames showing ids 100, 101, ... for 6 frames each; with `blend`, the frame
     before each change shows 40 % of the next marker."""
@@ -303,7 +319,7 @@ def _blocks(blend: bool) -> FrameIds:
     if blend:
         last = np.flatnonzero(ids[1:] != ids[:-1])
         thumbs[last] = 0.6 * thumbs[last] + 0.4 * thumbs[last + 1]
-    return FrameIds(np.arange(len(ids)) / 60.0, ids, thumbs.astype(np.uint8))
+    return FrameIds(np.arange(len(ids)) / 60.0, ids, dict(enumerate(thumbs.astype(np.uint8))))
 
 
 def test_warns_when_the_gopro_locks_to_the_display():
