@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import resource
 import statistics
 import subprocess
 import sys
@@ -212,8 +211,8 @@ MEMORY_PHASES_S = (15.0, 60.0)  # s of markers per phase; two phases, nothing be
 
 def memory(phases_s: tuple[float, ...] = MEMORY_PHASES_S) -> None:
     """Peak memory of `run_sync` on sessions that show markers throughout (two phases of
-    `phase_s`, only they rendered), in a fresh process each: the growth of the peak RSS
-    over the RSS after the imports, and (a second process) tracemalloc's peak."""
+    `phase_s`, only they rendered), in a fresh process each: the peak RSS over the RSS
+    after the imports, and (a second process) tracemalloc's peak."""
     with tempfile.TemporaryDirectory() as tmp:
         for phase_s in phases_s:
             spec = SessionSpec(
@@ -249,13 +248,21 @@ def _measure(session_dir: Path, mode: str) -> dict:
 
 
 def memory_child(session_dir: str, mode: str) -> None:
-    """One `run_sync` in this process; prints its memory figures as one JSON line."""
+    """One `run_sync` in this process; prints its memory figures as one JSON line. The
+    kernel's peak-RSS mark is reset after the imports (/proc/self/clear_refs), so the peak
+    is the stage's own."""
+    import gc
     import tracemalloc
 
-    def rss_mb() -> float:
-        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB on Linux
+    def status_mb(key: str) -> float:
+        with open("/proc/self/status") as f:
+            line = next(x for x in f if x.startswith(key + ":"))
+        return int(line.split()[1]) / 1024  # kB
 
-    base = rss_mb()
+    gc.collect()
+    with open("/proc/self/clear_refs", "w") as f:
+        f.write("5")  # peak RSS := current RSS
+    base = status_mb("VmRSS")
     if mode == "traced":
         tracemalloc.start()
     t0 = time.perf_counter()
@@ -263,7 +270,7 @@ def memory_child(session_dir: str, mode: str) -> None:
     seconds = time.perf_counter() - t0
     traced = tracemalloc.get_traced_memory()[1] / 2**20 if mode == "traced" else None
     print(json.dumps({
-        "base_mb": base, "peak_mb": rss_mb(), "traced_mb": traced, "seconds": seconds,
+        "base_mb": base, "peak_mb": status_mb("VmHWM"), "traced_mb": traced, "seconds": seconds,
         "gopro_frames": result.gopro.frames, "sync_frames": result.sync_camera.frames,
     }))  # fmt: skip
 

@@ -1,8 +1,10 @@
 """Synthetic cameras for tests, the demo and benchmarks.
 
 Patterns: `moving` (a textured scene sliding sideways), `sync` (the sync screen of a
-`SyncScreen` in front of a gray room: a frame whose exposure window straddles a marker
-change is the exposure-weighted blend of both markers) and `preencoded` (a cycle of
+`SyncScreen` filling the view, in the page's layout: marker, timing field white for
+the refresh in which the marker changes, reference ramp (`shared.sync_markers`); a frame
+whose exposure window straddles a change of what the screen shows is the exposure-weighted
+blend of both) and `preencoded` (a cycle of
 ready-made ~30 KB JPEGs, so a benchmark measures the recorder and not the encoder).
 
 Timing mimics a V4L2 camera: frame k is captured at open + k * period on
@@ -28,7 +30,7 @@ import simplejpeg
 
 from device.sources.base import Frame, Source, SourceGone
 from shared.clock import SessionClock
-from shared.sync_markers import SyncScreen, render_marker
+from shared.sync_markers import SyncScreen, screen_image
 
 Pattern = Literal["moving", "sync", "preencoded"]
 
@@ -64,7 +66,6 @@ class SyntheticOptions:
     max_frames: int | None = None
     buffers: int = 8  # like the V4L2 source: 267 ms of slack at 30 fps
     plug: Plug | None = None
-    marker_px: int = 400
     variants: int = 30  # distinct pre-encoded frames
     preencoded_quality: int = 65  # ~30 KB at 640x480
 
@@ -89,7 +90,6 @@ class SyntheticSource(Source):
         self._jitter = random.Random(self.options.seed)
         self._scene = _texture(width, height, self.options.seed)
         self._scene.flags.writeable = False
-        self._marker_frames: dict[int, np.ndarray] = {}
         self._encoded: list[bytes] = []
         self._t0 = 0
         self._k0 = 0  # frame index at _t0 (the last rate change)
@@ -177,20 +177,15 @@ class SyntheticSource(Source):
         if len(pieces) == 1:
             return self._screen_frame(pieces[0][1], k)
         acc = np.zeros((self.height, self.width), np.float32)
-        for weight, marker in pieces:
-            acc += self._screen_frame(marker, k).astype(np.float32) * (weight / exposure_ns)
+        for weight, state in pieces:
+            acc += self._screen_frame(state, k).astype(np.float32) * (weight / exposure_ns)
         return np.clip(acc + 0.5, 0, 255).astype(np.uint8)
 
-    def _screen_frame(self, marker: int | None, k: int) -> np.ndarray:
-        if marker is None:
+    def _screen_frame(self, state: tuple[int | None, bool], k: int) -> np.ndarray:
+        """The frame while the screen shows `state` (marker id, timing field white)."""
+        if state[0] is None:
             return self._moving(k)[..., 1]  # no screen in view: the room
-        if marker not in self._marker_frames:
-            frame = np.full((self.height, self.width), 90, np.uint8)
-            size = min(self.options.marker_px, self.height, self.width)
-            y, x = (self.height - size) // 2, (self.width - size) // 2
-            frame[y : y + size, x : x + size] = render_marker(marker, size)
-            self._marker_frames[marker] = frame
-        return self._marker_frames[marker]
+        return _screen_layout(*state, self.width, self.height)
 
 
 _PREENCODED: dict[tuple, list[bytes]] = {}
@@ -208,15 +203,27 @@ def _preencoded(width: int, height: int, options: SyntheticOptions) -> list[byte
     return _PREENCODED[key]
 
 
-def _exposure_pieces(screen: SyncScreen | None, a: int, b: int) -> list[tuple[int, int | None]]:
-    """[(duration ns, marker shown)] covering the window [a, b)."""
+State = tuple[int | None, bool]  # what the screen shows: marker id (None: none), field white
+
+
+def _exposure_pieces(screen: SyncScreen | None, a: int, b: int) -> list[tuple[int, State]]:
+    """[(duration ns, state shown)] covering the window [a, b)."""
     if screen is None:
-        return [(b - a, None)]
-    cuts = {t for t, _ in screen.changes_between(a + 1, b)}
+        return [(b - a, (None, False))]
+    cuts = set(screen.state_changes_between(a + 1, b))
     for start, schedule in screen.windows:
         cuts.update(t for t in (start, start + schedule.end_ns) if a < t < b)
     edges = [a, *sorted(cuts), b]
-    return [(t1 - t0, screen.marker_at(t0)) for t0, t1 in zip(edges, edges[1:], strict=False)]
+    return [(t1 - t0, screen.state_at(t0)) for t0, t1 in zip(edges, edges[1:], strict=False)]
+
+
+@functools.lru_cache(maxsize=8)  # a frame's exposure spans a few states; bounded memory
+def _screen_layout(marker: int, pulse: bool, width: int, height: int) -> np.ndarray:
+    """The sync screen as the page draws it full-screen (`screen_image`: marker, timing
+    field, ramp), filling the view."""
+    frame = screen_image(marker, pulse, (width, height))
+    frame.flags.writeable = False
+    return frame
 
 
 @functools.cache

@@ -11,9 +11,12 @@ from device.sources.base import SourceGone
 from device.sources.replay import ReplaySource
 from device.sources.synthetic import Plug, SyntheticOptions, SyntheticSource, _exposure_pieces
 from device.sources.v4l2 import V4L2Source, buffer_time_ns
+from server.pipeline.sync_detect import detect_sync_camera
+from server.pipeline.sync_field import read_field
 from shared.clock import SessionClock
 from shared.mcapio import SegmentWriter
-from shared.sync_markers import MarkerSchedule, SyncScreen
+from shared.sync_markers import RAMP_LEVELS, MarkerSchedule, SyncScreen
+from shared.topics import SYNC_IMAGE
 
 DETECTOR = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_1000))
 
@@ -50,15 +53,50 @@ def test_exposure_straddling_a_change_is_a_blend():
     start = clock.now_ns()
     screen = SyncScreen(((start, schedule),))
     pieces = _exposure_pieces(screen, start + 40_000_000, start + 60_000_000)
-    assert pieces == [(10_000_000, 101), (10_000_000, 202)]
+    assert pieces == [(10_000_000, (101, False)), (10_000_000, (202, True))]  # 202's pulse
     opts = SyntheticOptions(pattern="sync", screen=screen, exposure_us=20_000, quality=100)
     source = SyntheticSource("sync", 640, 480, 30, clock, opts)
-    a, b = source._screen_frame(101, 0), source._screen_frame(202, 0)  # noqa: SLF001
+    a, b = source._screen_frame(*pieces[0][1:], 0), source._screen_frame(*pieces[1][1:], 0)  # noqa: SLF001
     blend = source._sync(0, start + 40_000_000)  # exposure 40-60 ms  # noqa: SLF001
     expected = (a.astype(np.float32) + b) / 2
     assert np.abs(blend - expected).max() <= 1.0
     differ = a != b
     assert ((blend[differ] > 100) & (blend[differ] < 160)).all()  # mid-gray where they differ
+
+
+def test_sync_source_draws_the_timing_field_the_pipeline_reads(tmp_path):
+    """The synthetic sync camera shows the page's layout: through JPEG, MCAP and the
+    pipeline's detector, each frame's timing field reads the share of its exposure that
+    fell in a marker change's refresh, and its ramp the camera's (linear) response."""
+    clock = SessionClock.start()
+    start = clock.now_ns()
+    screen = SyncScreen(((start, MarkerSchedule.generate(4.0, seed=6)),))
+    exposure_ns = 10_000_000
+    opts = SyntheticOptions(
+        pattern="sync", screen=screen, exposure_us=exposure_ns // 1000, realtime=False,
+        max_frames=90, noise=2.0,
+    )  # fmt: skip
+    source = SyntheticSource("sync", 640, 480, 30, clock, opts)
+    source.open()
+    writer = SegmentWriter(tmp_path / "segment_0000.mcap")
+    for frame in source.frames():
+        writer.write_image(SYNC_IMAGE, frame.jpeg, frame.t_ns, frame.t_ns)
+    writer.close()
+    frames = detect_sync_camera(tmp_path, SYNC_IMAGE)
+    readings = read_field(frames.thumbs, frames.corners)
+    changes = np.array([t for t, _ in screen.changes_between(start, start + 2**40)])
+    truth = {}
+    for j, t in enumerate(frames.times):  # the exposure's overlap with the pulses
+        overlap = np.minimum(t + exposure_ns, changes + screen.pulse_ns) - np.maximum(t, changes)
+        truth[j] = float(np.clip(overlap, 0, None).sum()) / exposure_ns
+    assert len(readings.fraction) >= 0.95 * len(frames.ids)
+    got = np.array([(readings.fraction[j], truth[j]) for j in readings.fraction])
+    assert np.abs(got[:, 0] - got[:, 1]).max() <= 0.03
+    lit = got[:, 1] > 0
+    assert lit.sum() >= 10 and (~lit).sum() >= 40  # white only around the changes
+    assert ((got[:, 1] > 0.1) & (got[:, 1] < 0.9)).sum() >= 3  # partly lit ones among them
+    knots = np.array(list(readings.knots.values())) / 255
+    assert np.abs(knots - RAMP_LEVELS).max() <= 0.05  # code = light: a linear camera
 
 
 def test_synthetic_plug_and_driver_drops():
