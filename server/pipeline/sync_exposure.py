@@ -23,6 +23,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy import sparse
 from scipy.optimize import linprog
 
 from server.pipeline.sync_detect import NO_ID, FrameIds
@@ -215,9 +216,9 @@ def estimate_exposure(
     owner = np.concatenate(row_match)
     n = len(ig)
     bounds = [(None, None), (-1000, 1000), (0, max_s * 1e3)]
-    slack = np.zeros((len(a_ub), n))
-    slack[np.arange(len(a_ub)), owner] = -1
-    x = _solve(np.r_[0, 0, 0, np.ones(n)], np.hstack([a_ub, slack]), b_ub,
+    rows = np.arange(len(a_ub))
+    slack = sparse.csc_matrix((-np.ones(len(a_ub)), (rows, owner)), shape=(len(a_ub), n))
+    x = _solve(np.r_[0, 0, 0, np.ones(n)], sparse.hstack([a_ub, slack], format="csc"), b_ub,
                bounds + [(0, None)] * n)  # fmt: skip
     keep = x[3:][owner] <= OUTLIER_MS
     a_ub, b_ub = a_ub[keep], b_ub[keep]

@@ -22,6 +22,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy import sparse
 from scipy.optimize import linprog
 
 from server.pipeline.sync_detect import NO_ID
@@ -261,12 +262,10 @@ def _violations(lp: _Lp, drift_ppm_bound: float) -> np.ndarray:
     """Per match, the least L1 violation of its bracket constraints (ms)."""
     a, b = lp.rows()
     n = lp.n
-    slack = np.zeros((2 * n, n))
-    slack[np.arange(n), np.arange(n)] = -1
-    slack[n + np.arange(n), np.arange(n)] = -1
+    slack = -sparse.vstack([sparse.eye(n), sparse.eye(n)])  # sparse: n matches, not n^2
     c = np.concatenate([[0, 0], np.ones(n)])
     bounds = [(None, None), (-drift_ppm_bound, drift_ppm_bound)] + [(0, None)] * n
-    x = _solve(c, np.hstack([a, slack]), b, bounds)
+    x = _solve(c, sparse.hstack([a, slack], format="csc"), b, bounds)
     return x[2:]
 
 
