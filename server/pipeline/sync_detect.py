@@ -43,6 +43,7 @@ class ThumbStore(Mapping[int, np.ndarray]):
     `pread` on each access, so they live in the page cache, not in the process."""
 
     def __init__(self, folder: Path | None = None) -> None:
+        self._folder = folder or Path(tempfile.gettempdir())
         self._file = tempfile.TemporaryFile(dir=folder)  # gone when closed or collected
         self._slots: dict[int, int] = {}  # frame index -> slot in the file
         self._shape: tuple[int, ...] | None = None
@@ -54,7 +55,8 @@ class ThumbStore(Mapping[int, np.ndarray]):
             raise ValueError(f"thumbnail {index} is {thumb.shape}, the others {self._shape}")
         slot = self._slots.setdefault(index, len(self._slots))
         data = np.ascontiguousarray(thumb, np.uint8).tobytes()
-        os.pwrite(self._file.fileno(), data, slot * len(data))
+        if os.pwrite(self._file.fileno(), data, slot * len(data)) != len(data):
+            raise OSError(f"short write of a sync thumbnail in {self._folder}: disk full?")
 
     def renumber(self, index: Mapping[int, int]) -> None:
         """Frame `i` is now called `index[i]`."""
