@@ -23,6 +23,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy import sparse
 from scipy.optimize import linprog
 
 from server.pipeline.sync_detect import NO_ID, FrameIds
@@ -122,7 +123,7 @@ def blend_changes(
         raise ValueError("blend brackets need the frames' thumbnails")
     ids, t, th = frames.ids, frames.times, frames.thumbs
     n_frames = len(ids)
-    has = (lambda j: j in th) if isinstance(th, dict) else (lambda j: 0 <= j < n_frames)
+    has = th.__contains__  # the frames decoded densely
     use_field = bool(readings.fraction) and exposure_max_s <= pulse_s * 1.01  # a 59.94 fps frame
     period = float(np.median(np.diff(t))) if n_frames > 2 else pulse_s
     after = int(np.ceil(pulse_s / period)) + 1 if period > 0 else 0
@@ -215,9 +216,9 @@ def estimate_exposure(
     owner = np.concatenate(row_match)
     n = len(ig)
     bounds = [(None, None), (-1000, 1000), (0, max_s * 1e3)]
-    slack = np.zeros((len(a_ub), n))
-    slack[np.arange(len(a_ub)), owner] = -1
-    x = _solve(np.r_[0, 0, 0, np.ones(n)], np.hstack([a_ub, slack]), b_ub,
+    rows = np.arange(len(a_ub))
+    slack = sparse.csc_matrix((-np.ones(len(a_ub)), (rows, owner)), shape=(len(a_ub), n))
+    x = _solve(np.r_[0, 0, 0, np.ones(n)], sparse.hstack([a_ub, slack], format="csc"), b_ub,
                bounds + [(0, None)] * n)  # fmt: skip
     keep = x[3:][owner] <= OUTLIER_MS
     a_ub, b_ub = a_ub[keep], b_ub[keep]
