@@ -2,14 +2,18 @@
 session, against the limit measured in the same run, and peak memory at two lengths.
 
     python -m bench.bench_export [--quick] [--lengths 60,120] [--workers N] [--runs ...]
+                                 [--profile] [--root DIR]
 
-The limit is the same frames of the same plan decoded and resized (GoPro frame through
-UMI's mask/crop/resize, both tactile JPEGs decoded and resized) in the same worker
-processes, with nothing encoded or written. Each figure is given per second of wall time
-and per CPU second (this process and its workers: what the shared machine's load does
-not move); `--profile` adds the milliseconds of one core per frame of each part. Peak
-memory is the largest sum of the resident sizes of the exporting process and its workers,
-sampled every 20 ms.
+The limit is the same frames of the same plan read and decoded + resized (the plan and
+the tactile JPEGs read from the MCAP, as every export does first; then, in the same worker
+processes, the GoPro frame through UMI's mask/crop/resize and both tactile JPEGs decoded
+and resized), with nothing encoded or written. The session's files are read once before,
+so that the limit finds them in the page cache as the exports do. Each figure is given per
+second of wall time and per CPU second (this process and its workers: what the shared
+machine's load moves least), the latter also against decode + resize alone; `--profile`
+adds the CPU milliseconds per frame of each part, in this process with the workers'
+settings. Peak memory is the largest sum of the resident sizes of the exporting process
+and its workers, sampled every 20 ms. `--root DIR` keeps the built sessions for a rerun.
 """
 
 from __future__ import annotations
@@ -24,6 +28,7 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
 import psutil
 
 from server.exports.frames import (
@@ -93,70 +98,111 @@ def cpu_s() -> float:
 
 
 def limit_fps(session_dir: Path, options: ExportOptions, scratch: Path) -> dict:
-    """Frames per second, and per CPU second, of decode + resize with nothing written."""
-    plan = plan_export([session_dir], get_format("pretrain"), "all", options)
-    spool = spool_tactile(plan, scratch)
-    blocks = [b for bs in plan_blocks(plan, spool, scratch, tactile_names(plan)) for b in bs]
+    """Frames per second, and per CPU second, of reading and decoding + resizing the frames
+    with nothing encoded or written: the plan, the tactile JPEGs read from the MCAP (which
+    every export does first), then the same blocks in the same worker processes."""
     with PeakRss():  # as in run_format: its sampling costs the same CPU here
         c0, t0 = cpu_s(), time.perf_counter()
+        plan = plan_export([session_dir], get_format("pretrain"), "all", options)
+        spool = spool_tactile(plan, scratch)
+        read = cpu_s() - c0
+        blocks = [b for bs in plan_blocks(plan, spool, scratch, tactile_names(plan)) for b in bs]
         n = sum(o.count for o in render_blocks(blocks, settings_of(options), Sink("none"),
                                                options.workers))  # fmt: skip
         dt, dc = time.perf_counter() - t0, cpu_s() - c0
-    return {"fps": n / dt, "cpu_fps": n / dc}
+    return {"fps": n / dt, "cpu_fps": n / dc, "decode_cpu_fps": n / (dc - read),
+            "read_ms": read / n * 1e3}  # fmt: skip
+
+
+def _cpu_ms(fn, n: int) -> float:
+    """Milliseconds of CPU (this process) per frame that `fn()` takes over n frames."""
+    c0 = time.process_time()
+    fn()
+    return (time.process_time() - c0) / n * 1e3
 
 
 def stage_costs(session_dir: Path, options: ExportOptions, scratch: Path) -> dict[str, float]:
-    """Milliseconds of one core per GoPro frame for each part of a worker's work, on the
-    plan's first block, in this process (where the time goes)."""
+    """Milliseconds of CPU per GoPro frame for each part of an export, on the plan's first
+    block, in this process with the workers' settings (one thread, freed memory kept)."""
+    import pickle
+
     import av
     import cv2
+    import zarr
 
+    from server.exports.frames import BlockOut
+    from server.exports.heap import freed_memory_kept
     from server.exports.jpegxl import umi_compressor
     from server.exports.video import write_piece
 
     cv2.setNumThreads(1)
+    t: dict[str, float] = {}
+    c0 = time.process_time()
     plan = plan_export([session_dir], get_format("pretrain"), "all", options)
     spool = spool_tactile(plan, scratch)
-    block = plan_blocks(plan, spool, scratch, tactile_names(plan))[0][0]
-    settings = settings_of(options)
-    n = block.count
-    t = {}
-    t0 = time.perf_counter()
-    plain = ImageSettings(settings.size, settings.tactile_size, mask_gripper=False)
-    raw = list(_decode_block(block, plain))
-    t["GoPro decode + crop + resize, no mask"] = time.perf_counter() - t0
-    with av.open(block.chapter) as c:
-        frame = next(c.decode(video=0))
-    t0 = time.perf_counter()
-    for _ in range(n):
-        img = frame.to_ndarray(format="rgb24")
-    t["  of which to_ndarray(rgb24) at full size"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    for _ in range(n):
-        crop_resize(mask(img.copy(), settings), settings.size)
-    t["GoPro mask + crop + resize (incl. a copy)"] = time.perf_counter() - t0
-    fd = os.open(block.spool, os.O_RDONLY)
-    refs = {r for refs in block.tactile.values() for r in refs}
-    jpegs = [os.pread(fd, ln, off) for off, ln in refs]
-    os.close(fd)
-    t0 = time.perf_counter()
-    tactile = [tactile_image(j, settings.tactile_size) for j in jpegs]
-    t["tactile decode + resize (distinct frames)"] = time.perf_counter() - t0
-    codec = umi_compressor(options.compression_level, options.jpegxl_effort)
-    t0 = time.perf_counter()
-    for img in raw:
-        codec.encode(img)
-    t[f"JPEG XL GoPro (effort {options.jpegxl_effort})"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    for img in tactile:
-        codec.encode(img)
-    t[f"JPEG XL tactile, distinct frames (effort {options.jpegxl_effort})"] = (
-        time.perf_counter() - t0
+    t["plan + tactile JPEGs read from the MCAP (whole plan)"] = (
+        (time.process_time() - c0) / plan.frames * 1e3
     )
-    t0 = time.perf_counter()
-    write_piece(raw, scratch / "piece.mp4", settings.size, 60)
-    t["H.264 GoPro (LeRobot)"] = time.perf_counter() - t0
-    return {k: v / n * 1e3 for k, v in t.items()}
+    block = plan_blocks(plan, spool, scratch, tactile_names(plan))[0][0]
+    settings, n = settings_of(options), block.count
+    plain = ImageSettings(settings.size, settings.tactile_size, mask_gripper=False)
+    with freed_memory_kept():
+        full: list[np.ndarray] = []
+
+        def decode() -> None:
+            with av.open(block.chapter) as c:
+                c.streams.video[0].codec_context.thread_count = 1
+                for frame in c.decode(video=0):
+                    full.append(frame.to_ndarray(format="rgb24"))
+                    if len(full) == n:
+                        break
+
+        t["GoPro: PyAV decode + to_ndarray(rgb24), full size"] = _cpu_ms(decode, n)
+        t["GoPro: UMI's mask, in place"] = _cpu_ms(lambda: [mask(i, settings) for i in full], n)
+        raw: list[np.ndarray] = []
+        t["GoPro: centre crop + INTER_AREA resize"] = _cpu_ms(
+            lambda: raw.extend(crop_resize(i, settings.size) for i in full), n
+        )
+        full.clear()
+        t["  (check: the worker's whole GoPro path, no mask)"] = _cpu_ms(
+            lambda: list(_decode_block(block, plain)), n
+        )
+        fd = os.open(block.spool, os.O_RDONLY)
+        refs = {r for refs in block.tactile.values() for r in refs}
+        jpegs = [os.pread(fd, ln, off) for off, ln in refs]
+        os.close(fd)
+        tactile: list[np.ndarray] = []
+        t["tactile: JPEG decode + resize (each distinct frame once)"] = _cpu_ms(
+            lambda: tactile.extend(tactile_image(j, settings.tactile_size) for j in jpegs), n
+        )
+        codec = umi_compressor(options.compression_level, options.jpegxl_effort)
+        gopro: list[bytes] = []
+        t[f"JPEG XL: GoPro image (effort {options.jpegxl_effort})"] = _cpu_ms(
+            lambda: gopro.extend(codec.encode(i) for i in raw), n
+        )
+        tac: list[bytes] = []
+        t["JPEG XL: tactile images (each distinct frame once)"] = _cpu_ms(
+            lambda: tac.extend(codec.encode(i) for i in tactile), n
+        )
+    out = BlockOut(block.number, n, gopro=gopro, tactile={"a": gopro, "b": gopro})
+
+    def ipc() -> None:
+        pickle.loads(pickle.dumps(out, protocol=pickle.HIGHEST_PROTOCOL))
+
+    t["worker -> exporter: pickling a block's 3 x chunks"] = _cpu_ms(ipc, n)
+    store = zarr.ZipStore(str(scratch / "chunks.zip"), mode="w")
+
+    def put() -> None:
+        for k in ("a", "b", "c"):
+            for i, chunk in enumerate(gopro):
+                store[f"data/{k}/{i}.0.0.0"] = chunk
+
+    t["exporter: 3 chunks into the zip (ZipStore)"] = _cpu_ms(put, n)
+    store.close()
+    t["H.264: GoPro image (LeRobot, 1 thread)"] = _cpu_ms(
+        lambda: write_piece(raw, scratch / "piece.mp4", settings.size, 60), n
+    )
+    return t
 
 
 def run_format(session_dir: Path, fmt: str, out: Path, options: ExportOptions) -> dict:
@@ -170,51 +216,82 @@ def run_format(session_dir: Path, fmt: str, out: Path, options: ExportOptions) -
             "mb": result.bytes / 1e6, "rss": rss.peak / 1e6}  # fmt: skip
 
 
+def read_once(session_dir: Path) -> None:
+    """Read every file of the session, so that the limit (measured first) finds them in the
+    page cache as the exports after it do."""
+    for p in session_dir.rglob("*"):
+        if p.is_file():
+            with open(p, "rb") as f:
+                while f.read(1 << 22):
+                    pass
+
+
+def bench_session(session_dir: Path, scratch: Path, runs, base: ExportOptions, profile: bool):
+    read_once(session_dir)
+    limit = limit_fps(session_dir, base, scratch)
+    print(f"  limit (read + decode + resize, nothing encoded or written): {limit['fps']:7.1f} "
+          f"frames/s, {limit['cpu_fps']:6.1f} frames per CPU second (reading the plan and the "
+          f"tactile JPEGs from the MCAP: {limit['read_ms']:.2f} ms of it per frame); load "
+          f"average {os.getloadavg()[0]:.1f}")  # fmt: skip
+    if profile:
+        for part, ms in stage_costs(session_dir, base, scratch).items():
+            print(f"    {part:<64} {ms:6.2f} ms per GoPro frame")
+    for name, fmt, options in runs:
+        target = scratch.parent / f"{fmt}-{session_dir.name}" / "dataset"
+        r = run_format(session_dir, fmt, target, options)
+        print(f"  {name:<22} {r['fps']:7.1f} frames/s = {r['fps'] / limit['fps']:4.2f} "
+              f"of the limit; per CPU second {r['cpu_fps']:6.1f} = "
+              f"{r['cpu_fps'] / limit['cpu_fps']:4.2f} "
+              f"({r['cpu_fps'] / limit['decode_cpu_fps']:4.2f} of decode + resize alone); "
+              f"{r['frames']} frames, {r['mb']:6.1f} MB, peak RSS "
+              f"{r['rss']:6.0f} MB; load average {os.getloadavg()[0]:.1f}")  # fmt: skip
+        shutil.rmtree(target.parent)
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--quick", action="store_true", help="30 s and 60 s sessions")
+    ap.add_argument("--quick", action="store_true", help="45 s and 60 s sessions")
     ap.add_argument("--lengths", default="", help="session lengths in s, comma separated")
     ap.add_argument("--workers", type=int, default=0)
-    ap.add_argument("--runs", default="umi,umi-e7,pretrain,lerobot", help="which exports")
+    ap.add_argument("--runs", default="umi,umi-e3,umi-none,pretrain,lerobot", help="which exports")
     ap.add_argument("--profile", action="store_true", help="ms per frame of each part")
+    ap.add_argument("--root", default="", help="keep the sessions here, reuse them next time")
     args = ap.parse_args(argv if argv is not None else [])
     lengths = [float(x) for x in args.lengths.split(",") if x] or (
-        [30.0, 60.0] if args.quick else [60.0, 120.0]
+        [45.0, 60.0] if args.quick else [60.0, 120.0]
     )
     workers = args.workers or os.cpu_count() or 1
     base = ExportOptions(workers=workers)
-    e7 = base.model_copy(update={"jpegxl_effort": None})  # libjxl's default, UMI's script's
-    known = {"umi": ("umi", base), "umi-e7": ("umi", e7), "pretrain": ("pretrain", base),
-             "lerobot": ("lerobot", base)}  # fmt: skip
+    effort = base.jpegxl_effort
+    known = {
+        "umi": (f"umi (effort {effort})", "umi", base),
+        "umi-e3": ("umi (effort 3)", "umi", base.model_copy(update={"jpegxl_effort": 3})),
+        # what UMI's own script stores: imagecodecs' default effort
+        "umi-none": ("umi (effort None)", "umi", base.model_copy(update={"jpegxl_effort": None})),
+        "pretrain": (f"pretrain (effort {effort})", "pretrain", base),
+        "lerobot": ("lerobot", "lerobot", base),
+    }
     runs = [known[r] for r in args.runs.split(",")]
     print(f"GoPro {GOPRO_SIZE[0]}x{GOPRO_SIZE[1]} 59.94 fps, tactile 80x60 JPEG at 30 fps, "
           f"224x224 output, {workers} worker processes")  # fmt: skip
     tmp = Path(tempfile.mkdtemp(prefix="bench-export-"))
+    keep = Path(args.root) if args.root else tmp
     try:
         for length in lengths:
-            root = tmp / f"root-{length:.0f}"
+            root = keep / f"root-{length:.0f}"
             t0 = time.perf_counter()
-            session = build_processed_session(root, session_spec(length), invalid=())
-            print(f"\n{length:.0f} s session: built in {time.perf_counter() - t0:.0f} s")
+            sessions = sorted((root / "sessions").glob("*")) if args.root else []
+            if sessions:
+                session_dir = sessions[0]
+                print(f"\n{length:.0f} s session: {session_dir}")
+            else:
+                session_dir = build_processed_session(
+                    root, session_spec(length), invalid=()
+                ).session_dir
+                print(f"\n{length:.0f} s session: built in {time.perf_counter() - t0:.0f} s")
             scratch = tmp / f"scratch-{length:.0f}"
             scratch.mkdir()
-            limit = limit_fps(session.session_dir, base, scratch)
-            print(f"  limit (decode + resize, nothing written): {limit['fps']:7.1f} frames/s, "
-                  f"{limit['cpu_fps']:6.1f} frames per CPU second; load average "
-                  f"{os.getloadavg()[0]:.1f}")  # fmt: skip
-            if args.profile:
-                for part, ms in stage_costs(session.session_dir, base, scratch).items():
-                    print(f"    {part:<48} {ms:6.2f} ms per GoPro frame")
-            for fmt, options in runs:
-                label = fmt if fmt == "lerobot" else f"{fmt} (effort {options.jpegxl_effort or 7})"
-                target = tmp / f"{fmt}-{length:.0f}" / "dataset"
-                r = run_format(session.session_dir, fmt, target, options)
-                print(f"  {label:<17} {r['fps']:7.1f} frames/s = {r['fps'] / limit['fps']:4.2f} "
-                      f"of the limit; per CPU second {r['cpu_fps']:6.1f} = "
-                      f"{r['cpu_fps'] / limit['cpu_fps']:4.2f}; {r['frames']} frames, "
-                      f"{r['mb']:6.1f} MB, peak RSS {r['rss']:6.0f} MB; load average "
-                      f"{os.getloadavg()[0]:.1f}")  # fmt: skip
-                shutil.rmtree(target.parent)
+            bench_session(session_dir, scratch, runs, base, args.profile)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 

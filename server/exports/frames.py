@@ -26,6 +26,7 @@ import numpy as np
 import simplejpeg
 
 from server.exports.errors import ExportError
+from server.exports.heap import freed_memory_kept, keep_freed_memory
 from server.exports.plan import TACTILE, ExportEpisode, ExportPlan
 from server.pipeline.episodes import stream_times
 from shared.mcapio import ScanResult as _Scan
@@ -129,7 +130,9 @@ def tactile_image(jpeg: bytes, size: tuple[int, int]) -> np.ndarray:
 def spool_tactile(plan: ExportPlan, directory: Path) -> dict[tuple[str, str], dict[int, tuple]]:
     """Copy the tactile JPEGs the plan uses into one spool file per session.
 
-    Returns (session id, finger) -> {index in time order: (offset, length)}.
+    Returns (session id, finger) -> {index in time order: (offset, length)}. One pass over
+    the MCAP when each stream's frames are stored in time order (the recorder's way);
+    otherwise a first pass reads the times, to place each frame in time order.
     """
     out: dict[tuple[str, str], dict[int, tuple]] = {}
     for s in plan.sessions:
@@ -141,33 +144,62 @@ def spool_tactile(plan: ExportPlan, directory: Path) -> dict[tuple[str, str], di
         names = [n for n in TACTILE if wanted[n]]
         if not names:
             continue
-        raw = s.session_dir / "raw"
-        times = stream_times(raw, {n: STREAM_TOPICS[n] for n in names})
         path = directory / f"{s.session_id}.tactile"
-        offsets = {n: {} for n in names}
-        seen = {n: {} for n in names}  # log time -> occurrences, for equal times
-        by_topic = {STREAM_TOPICS[n]: n for n in names}
-        with open(path, "wb") as f:
-            for seg in session_segments(raw):
-                scan = _Scan()
-                for msg in iter_records(seg, scan):
-                    channel = scan.channels.get(msg.channel_id)
-                    name = by_topic.get(channel.topic) if channel is not None else None
-                    if name is None:
-                        continue
-                    k = int(np.searchsorted(times[name], msg.log_time, "left"))
-                    k += seen[name].get(msg.log_time, 0)
-                    seen[name][msg.log_time] = seen[name].get(msg.log_time, 0) + 1
-                    if k in wanted[name]:
-                        jpeg = _jpeg_of(msg.data)
-                        offsets[name][k] = (f.tell(), len(jpeg))
-                        f.write(jpeg)
+        offsets = spool_frames(s.session_dir / "raw", path, {n: wanted[n] for n in names})
         for n in names:
             missing = wanted[n] - offsets[n].keys()
             if missing:
                 raise ExportError(f"session {s.session_id}: {len(missing)} {n} frames unreadable")
             out[(s.session_id, n)] = offsets[n]
     return out
+
+
+def spool_frames(raw: Path, path: Path, wanted: dict[str, set[int]]) -> dict[str, dict[int, tuple]]:
+    """The `wanted` frames (stream name -> indexes in time order) of a session's MCAP into
+    the file `path`; returns stream name -> {index: (offset, length)}."""
+    try:
+        return _spool(raw, path, wanted, None)
+    except _Unsorted:
+        return _spool(raw, path, wanted, stream_times(raw, {n: STREAM_TOPICS[n] for n in wanted}))
+
+
+class _Unsorted(Exception):
+    pass
+
+
+def _spool(
+    raw: Path, path: Path, wanted: dict[str, set[int]], times: dict[str, np.ndarray] | None
+) -> dict[str, dict[int, tuple]]:
+    """A frame's index is its place in time order: from `times`, or (None) its place in
+    the file, while the file is in time order (_Unsorted when it is not)."""
+    names = list(wanted)
+    offsets = {n: {} for n in names}
+    seen = {n: {} for n in names}  # log time -> occurrences, for equal times
+    count = dict.fromkeys(names, 0)
+    last = dict.fromkeys(names, -1)
+    by_topic = {STREAM_TOPICS[n]: n for n in names}
+    with open(path, "wb") as f:
+        for seg in session_segments(raw):
+            scan = _Scan()
+            for msg in iter_records(seg, scan):
+                channel = scan.channels.get(msg.channel_id)
+                name = by_topic.get(channel.topic) if channel is not None else None
+                if name is None:
+                    continue
+                if times is None:
+                    if msg.log_time < last[name]:
+                        raise _Unsorted
+                    last[name], k = msg.log_time, count[name]
+                    count[name] += 1
+                else:
+                    k = int(np.searchsorted(times[name], msg.log_time, "left"))
+                    k += seen[name].get(msg.log_time, 0)
+                    seen[name][msg.log_time] = seen[name].get(msg.log_time, 0) + 1
+                if k in wanted[name]:
+                    jpeg = _jpeg_of(msg.data)
+                    offsets[name][k] = (f.tell(), len(jpeg))
+                    f.write(jpeg)
+    return offsets
 
 
 def _jpeg_of(data: bytes) -> bytes:
@@ -320,12 +352,15 @@ def render_blocks(
     """The blocks' outputs in order, from `workers` processes (0: one per CPU)."""
     workers = workers or os.cpu_count() or 1
     if workers == 1:
-        for b in blocks:
-            yield render_block(b, settings, sink)
+        with freed_memory_kept():
+            for b in blocks:
+                yield render_block(b, settings, sink)
         return
     import multiprocessing
 
-    pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"))
+    pool = ProcessPoolExecutor(
+        workers, mp_context=multiprocessing.get_context("spawn"), initializer=keep_freed_memory
+    )
     pending: deque = deque()
     todo = iter(blocks)
     try:

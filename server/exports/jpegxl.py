@@ -94,7 +94,8 @@ def umi_compressor(
     level: int | None = DEFAULT_LEVEL, effort: int | None = None, lossless: bool = False
 ) -> JpegXl:
     """The compressor UMI's replay-buffer script gives its image arrays (`effort` None
-    there: libjxl's default; 3 encodes about 3x faster at the same size)."""
+    there: imagecodecs' default, 5 in imagecodecs 2026.3; the export's default, 2, encodes
+    several times faster: docs/exports.md)."""
     return JpegXl(level=level, effort=effort, lossless=lossless, numthreads=1)
 
 

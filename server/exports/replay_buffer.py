@@ -12,7 +12,6 @@ since UMI reads a missing image chunk as a black frame.
 from __future__ import annotations
 
 import math
-import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -84,10 +83,9 @@ class ReplayBufferWriter:
 
 def verify(path: Path) -> None:
     """Every chunk of every array of the store is present; episode_ends matches the data."""
-    with zipfile.ZipFile(path) as z:
-        names = set(z.namelist())
     store = zarr.ZipStore(str(path), mode="r")
     try:
+        names = set(store.zf.namelist())  # the zip's central directory, read once
         root = zarr.open_group(store=store, mode="r")
         ends = root["meta"][EPISODE_ENDS][:]
         for key, arr in root["data"].arrays():

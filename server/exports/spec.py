@@ -26,11 +26,11 @@ class ExportOptions(BaseModel):
     tactile_size: tuple[Side, Side] = Field((224, 224), description="tactile images")
     compression_level: int = Field(99, ge=-1, le=100, description="JPEG XL level (UMI's)")
     jpegxl_effort: int | None = Field(
-        3,
+        2,
         ge=1,
         le=9,
-        description="JPEG XL effort (3: 3x faster than libjxl's default, 7, "
-        "which UMI's script uses, at the same size; None: that default)",
+        description="JPEG XL effort (2: on real GoPro frames the mean error of 3, files 3 "
+        "percent larger, encoded 20-30 percent faster; None: imagecodecs' default, 5 in 2026.3)",
     )
     mask_gripper: bool = Field(True, description="black out the gripper as UMI does")
     mask_mirror: bool = Field(False, description="black out the side mirrors (UMI --no_mirror)")
