@@ -13,7 +13,8 @@ second of wall time and per CPU second (this process and its workers: what the s
 machine's load moves least), the latter also against decode + resize alone; `--profile`
 adds the CPU milliseconds per frame of each part, in this process with the workers'
 settings. Peak memory is the largest sum of the resident sizes of the exporting process
-and its workers, sampled every 20 ms. `--root DIR` keeps the built sessions for a rerun.
+and its workers, sampled every 20 ms; each length runs in a process of its own, so that its
+peak is its own. `--root DIR` keeps the built sessions for a rerun.
 """
 
 from __future__ import annotations
@@ -260,6 +261,15 @@ def main(argv: list[str] | None = None) -> None:
     lengths = [float(x) for x in args.lengths.split(",") if x] or (
         [45.0, 60.0] if args.quick else [60.0, 120.0]
     )
+    if len(lengths) > 1:  # each length in a process of its own: a peak RSS of its own
+        import subprocess
+        import sys
+
+        rest = [a for a in (argv or []) if a != "--quick"]
+        for length in lengths:
+            subprocess.run([sys.executable, "-m", "bench.bench_export", *rest,
+                            "--lengths", f"{length:g}"], check=True)  # fmt: skip
+        return
     workers = args.workers or os.cpu_count() or 1
     base = ExportOptions(workers=workers)
     effort = base.jpegxl_effort
