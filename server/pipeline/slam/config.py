@@ -44,15 +44,33 @@ class SlamConfig(BaseModel):
     inertial: bool = Field(True, description="use the GoPro IMU when it is sane")
     imu_max_gap_s: float = 0.05
     imu_rate_hz: tuple[float, float] = (100.0, 2000.0)
-    cam_to_tcp_m: tuple[float, float, float] = Field(
-        (0.0, 0.086, 0.21965),
-        description="TCP in camera axes: UMI's cam_to_center_height 0.086 m, tip offset "
-        "0.01465 m (GoPro mount) + 0.205 m (TCP offset)",
-    )
     save_atlas: bool = Field(
         False,
         description="have ORB-SLAM3 write its atlas (map_atlas.osa) at shutdown; nothing in "
         "the pipeline reads it, and ORB-SLAM3 often dies with SIGSEGV writing it",
+    )
+    attempts: int = Field(
+        2,
+        ge=1,
+        description="ORB-SLAM3 runs at most: its threads make runs differ, and now and then one "
+        "goes wrong; another run is made while the last disagrees with the table tag by more "
+        "than `rerun_above_tag_rms_m`, and the run that agrees best is kept",
+    )
+    rerun_above_tag_rms_m: float | None = Field(
+        0.03,
+        ge=0,
+        description="RMS distance (m) between the camera positions of SLAM and of the table "
+        "tag's sightings above which SLAM runs again (good runs: 0.5-1.5 cm on the tests' "
+        "clips); None: never; no rerun when the tag was not seen",
+    )
+    mono_below_tracked: float | None = Field(
+        0.8,
+        ge=0,
+        le=1,
+        description="a mono-inertial run that tracked less than this share of the frames fed "
+        "is followed by a monocular one, kept when it tracks clearly more and the table tag "
+        "gives its scale (ORB-SLAM3 resets an inertial map on a loss before its inertial "
+        "initialisation has finished); None: never",
     )
     timeout_s: float = 3600.0
 

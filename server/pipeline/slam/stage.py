@@ -15,6 +15,7 @@ import json
 import shutil
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -49,7 +50,7 @@ from server.pipeline.slam.config import (
 from server.pipeline.slam.imu import imu_problem, imu_rate, load_imu
 from server.pipeline.slam.runner import run_child
 from server.pipeline.slam.settings import camera_to_body, write_settings
-from server.pipeline.slam.summary import EpisodeSlam, ScaleSource, SlamSummary
+from server.pipeline.slam.summary import EpisodeSlam, ScaleSource, SlamAttempt, SlamSummary
 from server.pipeline.slam.tag import fit_tag_frame
 from server.pipeline.slam.trajectory import (
     STATE_OK,
@@ -225,33 +226,154 @@ def _run_orbslam3(ctx, chapters, times, episodes, t0):
         tag_dictionary=gripper.dictionary,
         tag_every=cfg.tag_every,
     )
-    t_track = time.monotonic()
-    maps, crash = run_child(job, work, ctx.progress, cfg.timeout_s)
-    if crash:
-        notes.append(crash)
-    tracking_s = time.monotonic() - t_track  # with the child's start and vocabulary load
-    traj, result = _assemble(work, times, imu is not None, cfg)
-    traj, scale_source, world, tag = _world_frame(traj, result, imu is not None, notes)
+    attempts: list[SlamAttempt] = []
+    run = _best_run(ctx, job, work, times, cfg, attempts)
+    if _falls_short(run, len(fed), cfg) and not (ctx.raw / "slam" / USER_SETTINGS).exists():
+        (work / "mono").mkdir()
+        mono_settings = _settings_file(ctx, cfg, gripper.intrinsics, None, work / "mono")
+        mono_job = job.model_copy(
+            update={"inertial": False, "imu_npz": None, "settings": str(mono_settings.resolve())}
+        )
+        mono = _best_run(ctx, mono_job, work, times, cfg, attempts)
+        run = _better_mode(run, mono, len(fed), cfg)
+    run.attempt.kept = True
+    notes += run.notes
+    traj, result = run.traj, run.result
     summary = _summarise(
-        traj, episodes, "orbslam3", "mono-inertial" if imu is not None else "mono", str(vocab),
-        scale_source, world, t0, notes,
+        traj, episodes, "orbslam3", "mono-inertial" if run.inertial else "mono", str(vocab),
+        run.scale_source, run.world, t0, notes,
     )  # fmt: skip
     summary.resolution = (cfg.settings.width, cfg.settings.height)
     summary.fed_frames = len(fed)
-    summary.maps = maps
+    summary.maps = run.maps
     summary.map_resets = _map_resets(result["state"])
-    loop_s = float(result.get("loop_s", tracking_s))
+    summary.attempts = attempts
+    loop_s = float(result.get("loop_s", run.seconds))
     summary.tracking_fps = len(fed) / loop_s if loop_s > 0 else None
     if "timing" in result:
         t = json.loads(str(result["timing"]))
         summary.timing = {f"{k}_wall_s": v for k, v in t["wall"].items()}
         summary.timing |= {f"{k}_cpu_s": v for k, v in t["cpu"].items()}
         summary.timing |= {"process_cpu_s": t["process_cpu"], "loop_s": t["loop"]}
-    summary.tag_sightings, summary.tag_rms_m, summary.tag_scale = tag
-    if (work / f"{ATLAS_NAME}.osa").exists():
-        (work / f"{ATLAS_NAME}.osa").replace(ctx.derived / SLAM_ATLAS)
+    summary.tag_sightings, summary.tag_rms_m, summary.tag_scale = run.tag
+    if (run.work / f"{ATLAS_NAME}.osa").exists():
+        (run.work / f"{ATLAS_NAME}.osa").replace(ctx.derived / SLAM_ATLAS)
     shutil.rmtree(work, ignore_errors=True)
     return summary, traj
+
+
+@dataclass
+class _Run:
+    """One ORB-SLAM3 pass, assembled and moved into the tag's frame."""
+
+    work: Path
+    inertial: bool
+    traj: Trajectory
+    result: dict
+    maps: int
+    scale_source: ScaleSource
+    world: str
+    tag: tuple[int, float | None, float | None]  # sightings, RMS (m), scale
+    notes: list[str]
+    seconds: float  # with the child's start and vocabulary load
+    attempt: SlamAttempt
+    fed_tracked: int  # of the frames handed to ORB-SLAM3, those tracked
+
+    @property
+    def tag_rms_m(self) -> float | None:
+        return self.tag[1]
+
+
+def _best_run(ctx, job: ChildJob, work: Path, times, cfg: SlamConfig, attempts: list):
+    """ORB-SLAM3 run until a run agrees with the table tag (at most `cfg.attempts` runs), and
+    the one that agrees best; each run is added to `attempts`. A crash of the first run
+    refuses the stage, of a later one ends the reruns."""
+    runs: list[_Run] = []
+    for _ in range(cfg.attempts):
+        k = len(attempts) + 1
+        t0 = time.monotonic()
+        try:
+            run = _one_run(ctx, job, work / f"run{k}", times, cfg, k)
+        except StageRefused as exc:
+            if not runs:
+                raise
+            failed = SlamAttempt(mode=_mode(job.inertial), tracked=0, maps=0, tag_rms_m=None,
+                                 seconds=time.monotonic() - t0, note=str(exc))  # fmt: skip
+            attempts.append(failed)
+            break
+        runs.append(run)
+        attempts.append(run.attempt)
+        if not _disagrees_with_tag(run, cfg):
+            break
+    best = min(runs, key=_tag_disagreement)
+    if len(runs) > 1:
+        rms = ", ".join(_cm(r.tag_rms_m) for r in runs)
+        best.notes.append(
+            f"ORB-SLAM3 ({_mode(job.inertial)}) ran {len(runs)} times (table-tag RMS per run: "
+            f"{rms}; rerun above {_cm(cfg.rerun_above_tag_rms_m)}): kept run "
+            f"{attempts.index(best.attempt) + 1}"
+        )
+    return best
+
+
+def _one_run(ctx, job: ChildJob, work: Path, times, cfg: SlamConfig, k: int) -> _Run:
+    t0 = time.monotonic()
+    label = "" if k == 1 else f" (run {k})"
+    maps, crash = run_child(job, work, lambda f, m: ctx.progress(f, m + label), cfg.timeout_s)
+    notes = [crash] if crash else []
+    traj, result = _assemble(work, times, job.inertial, cfg)
+    traj, scale_source, world, tag = _world_frame(traj, result, job.inertial, notes)
+    seconds = time.monotonic() - t0
+    attempt = SlamAttempt(
+        mode=_mode(job.inertial),
+        tracked=int(traj.tracked.sum()),
+        maps=maps,
+        tag_rms_m=tag[1],
+        seconds=seconds,
+        note="; ".join(notes) or None,
+    )
+    fed_tracked = int(traj.tracked[np.asarray(job.frames)].sum())
+    return _Run(work, job.inertial, traj, result, maps, scale_source, world, tag, notes,
+                seconds, attempt, fed_tracked)  # fmt: skip
+
+
+def _falls_short(run: _Run, fed: int, cfg: SlamConfig) -> bool:
+    """A mono-inertial run that tracked too little: ORB-SLAM3 resets an inertial map on a
+    loss before its inertial initialisation has finished (docs/slam.md)."""
+    limit = cfg.mono_below_tracked
+    return run.inertial and limit is not None and run.fed_tracked < limit * fed
+
+
+def _better_mode(inertial: _Run, mono: _Run, fed: int, cfg: SlamConfig) -> _Run:
+    """The monocular run when it tracked clearly more (5 % of the frames fed) and agrees
+    with the table tag, which gives its scale; else the inertial one."""
+    share = f"{inertial.fed_tracked / fed:.1%} vs monocular {mono.fed_tracked / fed:.1%}"
+    more = mono.fed_tracked >= inertial.fed_tracked + 0.05 * fed
+    agrees = mono.scale_source == "tag" and not _disagrees_with_tag(mono, cfg)
+    if more and agrees:
+        mono.notes.append(f"mono-inertial tracked too little ({share} of the frames fed): kept "
+                          "the monocular run, scaled by the table tag")  # fmt: skip
+        return mono
+    why = "not clearly more" if not more else f"monocular tag RMS {_cm(mono.tag_rms_m)}"
+    inertial.notes.append(f"mono-inertial tracked {share} ({why}): kept mono-inertial")
+    return inertial
+
+
+def _mode(inertial: bool) -> str:
+    return "mono-inertial" if inertial else "mono"
+
+
+def _tag_disagreement(run: _Run) -> tuple[bool, float]:
+    return run.tag_rms_m is None, run.tag_rms_m or 0.0
+
+
+def _disagrees_with_tag(run: _Run, cfg: SlamConfig) -> bool:
+    limit = cfg.rerun_above_tag_rms_m
+    return limit is not None and run.tag_rms_m is not None and run.tag_rms_m > limit
+
+
+def _cm(metres: float | None) -> str:
+    return "no tag" if metres is None else f"{100 * metres:.1f} cm"
 
 
 def _settings_file(ctx, cfg: SlamConfig, intrinsics: dict, imu, work: Path) -> Path:
