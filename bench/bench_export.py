@@ -51,17 +51,17 @@ from server.exports.spec import ExportOptions
 from synth.gopro_session import SessionSpec
 from synth.processed_session import build_processed_session
 
-GOPRO_SIZE = (960, 720)
+GOPRO_SIZE = (960, 720)  # `--gopro-size 2704x2028`: what UMI's GoPro settings record
 
 
-def session_spec(length_s: float) -> SessionSpec:
+def session_spec(length_s: float, gopro_size: tuple[int, int] = GOPRO_SIZE) -> SessionSpec:
     """Sync phases of 8 s at both ends; 10 s episodes with 1 s pauses between them."""
     episodes, t = [], 10.0
     while t + 10.0 < length_s - 10.0:
         episodes.append((t, t + 10.0))
         t += 11.0
     return SessionSpec(
-        seed=5, duration_s=length_s, phase_s=8.0, gopro_size=GOPRO_SIZE, drift_ppm=30.0,
+        seed=5, duration_s=length_s, phase_s=8.0, gopro_size=gopro_size, drift_ppm=30.0,
         episodes=tuple(episodes), chapter_frames=4000,
     )  # fmt: skip
 
@@ -257,7 +257,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--runs", default="umi,umi-e3,umi-none,pretrain,lerobot", help="which exports")
     ap.add_argument("--profile", action="store_true", help="ms per frame of each part")
     ap.add_argument("--root", default="", help="keep the sessions here, reuse them next time")
+    ap.add_argument("--gopro-size", default="960x720", help="the GoPro clip's WxH")
     args = ap.parse_args(argv if argv is not None else [])
+    gopro_size = tuple(int(v) for v in args.gopro_size.lower().split("x"))
     lengths = [float(x) for x in args.lengths.split(",") if x] or (
         [45.0, 60.0] if args.quick else [60.0, 120.0]
     )
@@ -282,7 +284,7 @@ def main(argv: list[str] | None = None) -> None:
         "lerobot": ("lerobot", "lerobot", base),
     }
     runs = [known[r] for r in args.runs.split(",")]
-    print(f"GoPro {GOPRO_SIZE[0]}x{GOPRO_SIZE[1]} 59.94 fps, tactile 80x60 JPEG at 30 fps, "
+    print(f"GoPro {gopro_size[0]}x{gopro_size[1]} 59.94 fps, tactile 80x60 JPEG at 30 fps, "
           f"224x224 output, {workers} worker processes")  # fmt: skip
     tmp = Path(tempfile.mkdtemp(prefix="bench-export-"))
     keep = Path(args.root) if args.root else tmp
@@ -296,7 +298,7 @@ def main(argv: list[str] | None = None) -> None:
                 print(f"\n{length:.0f} s session: {session_dir}")
             else:
                 session_dir = build_processed_session(
-                    root, session_spec(length), invalid=()
+                    root, session_spec(length, gopro_size), invalid=()
                 ).session_dir
                 print(f"\n{length:.0f} s session: built in {time.perf_counter() - t0:.0f} s")
             scratch = tmp / f"scratch-{length:.0f}"
