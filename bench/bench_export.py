@@ -132,7 +132,7 @@ def stage_costs(session_dir: Path, options: ExportOptions, scratch: Path) -> dic
     import zarr
 
     from server.exports.frames import BlockOut
-    from server.exports.heap import freed_memory_kept
+    from server.exports.heap import keep_freed_memory
     from server.exports.jpegxl import umi_compressor
     from server.exports.video import write_piece
 
@@ -147,44 +147,44 @@ def stage_costs(session_dir: Path, options: ExportOptions, scratch: Path) -> dic
     block = plan_blocks(plan, spool, scratch, tactile_names(plan))[0][0]
     settings, n = settings_of(options), block.count
     plain = ImageSettings(settings.size, settings.tactile_size, mask_gripper=False)
-    with freed_memory_kept():
-        full: list[np.ndarray] = []
+    keep_freed_memory()  # the workers' settings (this process exists for the benchmark)
+    full: list[np.ndarray] = []
 
-        def decode() -> None:
-            with av.open(block.chapter) as c:
-                c.streams.video[0].codec_context.thread_count = 1
-                for frame in c.decode(video=0):
-                    full.append(frame.to_ndarray(format="rgb24"))
-                    if len(full) == n:
-                        break
+    def decode() -> None:
+        with av.open(block.chapter) as c:
+            c.streams.video[0].codec_context.thread_count = 1
+            for frame in c.decode(video=0):
+                full.append(frame.to_ndarray(format="rgb24"))
+                if len(full) == n:
+                    break
 
-        t["GoPro: PyAV decode + to_ndarray(rgb24), full size"] = _cpu_ms(decode, n)
-        t["GoPro: UMI's mask, in place"] = _cpu_ms(lambda: [mask(i, settings) for i in full], n)
-        raw: list[np.ndarray] = []
-        t["GoPro: centre crop + INTER_AREA resize"] = _cpu_ms(
-            lambda: raw.extend(crop_resize(i, settings.size) for i in full), n
-        )
-        full.clear()
-        t["  (check: the worker's whole GoPro path, no mask)"] = _cpu_ms(
-            lambda: list(_decode_block(block, plain)), n
-        )
-        fd = os.open(block.spool, os.O_RDONLY)
-        refs = {r for refs in block.tactile.values() for r in refs}
-        jpegs = [os.pread(fd, ln, off) for off, ln in refs]
-        os.close(fd)
-        tactile: list[np.ndarray] = []
-        t["tactile: JPEG decode + resize (each distinct frame once)"] = _cpu_ms(
-            lambda: tactile.extend(tactile_image(j, settings.tactile_size) for j in jpegs), n
-        )
-        codec = umi_compressor(options.compression_level, options.jpegxl_effort)
-        gopro: list[bytes] = []
-        t[f"JPEG XL: GoPro image (effort {options.jpegxl_effort})"] = _cpu_ms(
-            lambda: gopro.extend(codec.encode(i) for i in raw), n
-        )
-        tac: list[bytes] = []
-        t["JPEG XL: tactile images (each distinct frame once)"] = _cpu_ms(
-            lambda: tac.extend(codec.encode(i) for i in tactile), n
-        )
+    t["GoPro: PyAV decode + to_ndarray(rgb24), full size"] = _cpu_ms(decode, n)
+    t["GoPro: UMI's mask, in place"] = _cpu_ms(lambda: [mask(i, settings) for i in full], n)
+    raw: list[np.ndarray] = []
+    t["GoPro: centre crop + INTER_AREA resize"] = _cpu_ms(
+        lambda: raw.extend(crop_resize(i, settings.size) for i in full), n
+    )
+    full.clear()
+    t["  (check: the worker's whole GoPro path, no mask)"] = _cpu_ms(
+        lambda: list(_decode_block(block, plain)), n
+    )
+    fd = os.open(block.spool, os.O_RDONLY)
+    refs = {r for refs in block.tactile.values() for r in refs}
+    jpegs = [os.pread(fd, ln, off) for off, ln in refs]
+    os.close(fd)
+    tactile: list[np.ndarray] = []
+    t["tactile: JPEG decode + resize (each distinct frame once)"] = _cpu_ms(
+        lambda: tactile.extend(tactile_image(j, settings.tactile_size) for j in jpegs), n
+    )
+    codec = umi_compressor(options.compression_level, options.jpegxl_effort)
+    gopro: list[bytes] = []
+    t[f"JPEG XL: GoPro image (effort {options.jpegxl_effort})"] = _cpu_ms(
+        lambda: gopro.extend(codec.encode(i) for i in raw), n
+    )
+    tac: list[bytes] = []
+    t["JPEG XL: tactile images (each distinct frame once)"] = _cpu_ms(
+        lambda: tac.extend(codec.encode(i) for i in tactile), n
+    )
     out = BlockOut(block.number, n, gopro=gopro, tactile={"a": gopro, "b": gopro})
 
     def ipc() -> None:

@@ -26,7 +26,7 @@ import numpy as np
 import simplejpeg
 
 from server.exports.errors import ExportError
-from server.exports.heap import freed_memory_kept, keep_freed_memory
+from server.exports.heap import keep_freed_memory
 from server.exports.inpaint import BlockTags, block_tags, inpaint_frame
 from server.exports.plan import TACTILE, ExportEpisode, ExportPlan
 from server.pipeline.episodes import stream_times
@@ -358,10 +358,9 @@ def render_blocks(
 ) -> Iterator[BlockOut]:
     """The blocks' outputs in order, from `workers` processes (0: one per CPU)."""
     workers = workers or os.cpu_count() or 1
-    if workers == 1:
-        with freed_memory_kept():
-            for b in blocks:
-                yield render_block(b, settings, sink)
+    if workers == 1:  # in this process, with glibc's malloc defaults (server/exports/heap.py)
+        for b in blocks:
+            yield render_block(b, settings, sink)
         return
     import multiprocessing
 

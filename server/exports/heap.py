@@ -7,14 +7,18 @@ again, page by page, each page zeroed by the kernel. At 224x224 that was about h
 image's encoding time (docs/benchmarks.md, "Export"). Raising the trim threshold (and
 fixing the mmap threshold, which glibc would otherwise move) keeps those pages mapped;
 the encoded bytes are the same. A no-op where the C library is not glibc.
+
+Only for processes that exist to encode (the export's workers, the benchmark): setting
+`M_MMAP_THRESHOLD` turns glibc's dynamic mmap threshold off for the rest of the process's
+life, which made every later large allocation of a long-lived process (the server, a test
+run) an mmap/munmap pair: torch training in the same process ran ~40 % slower. An export
+with one worker runs in the calling process and keeps glibc's defaults.
 """
 
 from __future__ import annotations
 
-import contextlib
 import ctypes
 import ctypes.util
-from collections.abc import Iterator
 
 M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3  # glibc's malloc.h
 GLIBC_DEFAULT = 128 * 1024
@@ -36,18 +40,3 @@ def keep_freed_memory() -> None:
     if libc is not None:
         libc.mallopt(M_MMAP_THRESHOLD, MMAP_BYTES)
         libc.mallopt(M_TRIM_THRESHOLD, TRIM_BYTES)
-
-
-@contextlib.contextmanager
-def freed_memory_kept() -> Iterator[None]:
-    """`keep_freed_memory` for a while in this process, then glibc's defaults again and the
-    kept memory returned (an export run in the exporting process itself: `--workers 1`)."""
-    keep_freed_memory()
-    try:
-        yield
-    finally:
-        libc = _libc()
-        if libc is not None:
-            libc.mallopt(M_TRIM_THRESHOLD, GLIBC_DEFAULT)
-            libc.mallopt(M_MMAP_THRESHOLD, GLIBC_DEFAULT)
-            libc.malloc_trim(0)
