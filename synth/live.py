@@ -32,6 +32,7 @@ from shared.manifest import (
     write_manifest,
 )
 from shared.mcapio import SegmentWriter, file_sha256
+from synth.waiting import wait_until
 
 
 def free_port() -> int:
@@ -189,13 +190,7 @@ class LiveServer:
         return httpx.Client(base_url=self.url, headers=headers, timeout=60)
 
     def wait_for(self, predicate, timeout_s: float = 120.0, what: str = "condition"):
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            value = predicate()
-            if value:
-                return value
-            time.sleep(0.3)
-        raise AssertionError(f"timed out waiting for {what}")
+        return wait_until(predicate, what, timeout_s, every_s=0.3)
 
 
 def live_server(

@@ -12,17 +12,14 @@ from gpiozero.pins.mock import MockFactory
 from device.config import DeviceConfig, parse_config
 from device.controls import Controls
 from device.recorder import Recorder
+from synth.waiting import wait_until
 
 STREAMS = ("sync", "tactile_left", "tactile_right")
 
 
 def poll(condition: Callable[[], object], timeout: float = 30.0, what: str = "condition") -> None:
     """Wait for `condition` (generous timeout: the CI machine is small and shared)."""
-    deadline = time.monotonic() + timeout
-    while not condition():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}")
-        time.sleep(0.02)
+    wait_until(condition, what, timeout, every_s=0.02)
 
 
 @pytest.fixture

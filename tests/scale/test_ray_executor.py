@@ -17,6 +17,7 @@ from server.jobs import JobKind, cancel_job, enqueue
 from server.storage import DataRoot
 from synth.gopro_session import SessionSpec, generate_session
 from synth.live import mint_token, start_server
+from synth.waiting import wait_until
 
 KINDS = {
     "where": "rayhelpers:where",
@@ -53,15 +54,6 @@ def _wait_final(catalog: Catalog, job_id: int, timeout_s: float = 120.0) -> Job:
     raise AssertionError(f"job {job_id} did not finish")
 
 
-def _until(predicate, timeout_s: float):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if value := predicate():
-            return value
-        time.sleep(0.3)
-    raise AssertionError("timed out")
-
-
 def _queue(catalog: Catalog, kind: str) -> int:
     with catalog.session() as s:
         return enqueue(s, kind, None).id
@@ -90,7 +82,7 @@ def test_a_cancelled_job_stops_its_ray_task(ray_executor):
 
     held, stuck = _queue(catalog, "hold"), _queue(catalog, "stuck")
     for job_id in (held, stuck):
-        _until(lambda j=job_id: worker(j), 120)
+        wait_until(lambda j=job_id: worker(j), f"job {job_id} on a worker", 120)
         cancel_job(catalog, executor.root, KINDS, job_id)
     job = _wait_final(catalog, held)
     assert (job.state, job.message) == ("cancelled", "cancelled by request")
@@ -105,7 +97,7 @@ def test_a_cancelled_job_stops_its_ray_task(ray_executor):
             return True
         return False
 
-    _until(gone, 60)
+    wait_until(gone, "the killed job gone", 60)
 
 
 def test_declared_resources_become_task_options(ray_executor):
@@ -138,7 +130,7 @@ def test_server_on_ray_verifies_and_processes_a_session(ray_cluster, tmp_path):
             ended = jobs.get("process", {}).get("state") in ("done", "failed")
             return (view, jobs) if ended else None
 
-        view, jobs = _until(processed, 240)
+        view, jobs = wait_until(processed, "the session processed", 240)
         assert view["status"] == "verified" and jobs["ingest"]["state"] == "done"
         assert jobs["process"]["state"] == "done", jobs["process"]["message"]
         assert (root / "sessions" / sid / "derived" / "sync.json").is_file()

@@ -18,6 +18,7 @@ from server.config import ServerSettings
 from shared.manifest import read_manifest
 from shared.mcapio import file_sha256
 from synth.live import ServerProcess, make_session, mint_token, start_server
+from synth.waiting import wait_until
 
 TUS = {"Tus-Resumable": "1.0.0"}
 
@@ -47,15 +48,6 @@ def _client(srv: ServerProcess, token: str) -> httpx.Client:
 
 def _status(c: httpx.Client, session_id: str) -> str:
     return c.get(f"/api/v1/sessions/{session_id}").json()["status"]
-
-
-def _wait(predicate, what: str, timeout_s: float = 120.0):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if value := predicate():
-            return value
-        time.sleep(0.3)
-    raise AssertionError(f"timed out waiting for {what}")
 
 
 def test_upload_begun_on_one_server_resumes_on_the_other(two_servers, tmp_path):
@@ -88,7 +80,7 @@ def test_upload_begun_on_one_server_resumes_on_the_other(two_servers, tmp_path):
         }
         assert files[seg.name]["sha256"] == file_sha256(seg)
     with _client(a, tokens["user"]) as user:
-        assert _wait(lambda: _status(user, manifest.session_id) == "verified", "verified")
+        assert wait_until(lambda: _status(user, manifest.session_id) == "verified", "verified")
 
 
 def _metadata(session_id: str, name: str) -> str:
@@ -106,14 +98,14 @@ def test_each_job_runs_once_with_two_servers(two_servers, tmp_path):
         ids.append(read_manifest(make_session(pi, segments=1, frames=10, seed=i)).session_id)
         assert not upload_pending(pi, srv.url, tokens["device"]).errors
     with _client(a, tokens["user"]) as user:
-        _wait(lambda: all(_status(user, s) == "verified" for s in ids), "all verified")
+        wait_until(lambda: all(_status(user, s) == "verified" for s in ids), "all verified")
 
     def settled() -> list[Job] | None:
         with catalog.session() as db:
             jobs = db.scalars(select(Job)).all()
         return jobs if all(j.state in ("done", "failed") for j in jobs) else None
 
-    jobs = _wait(settled, "every job finished")
+    jobs = wait_until(settled, "every job finished")
     assert {j.session_id for j in jobs if j.kind == "ingest"} == set(ids)
     assert {j.attempts for j in jobs} == {1}, [(j.id, j.kind, j.attempts) for j in jobs]
     with catalog.session() as db:  # no job queued twice for the same work

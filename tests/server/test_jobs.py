@@ -22,6 +22,7 @@ from server.jobs import (
 )
 from server.storage import DataRoot
 from synth.job_gates import GATES as GATE_KINDS
+from synth.waiting import wait_until
 
 HELPERS = Path(__file__).resolve().parent
 KINDS = {
@@ -51,14 +52,12 @@ def _queue(catalog: Catalog, kind: str, max_attempts: int = 3) -> int:
 
 
 def _wait_final(catalog: Catalog, job_id: int, timeout_s: float = 180.0) -> Job:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
+    def final() -> Job | None:
         with catalog.session() as s:
             job = s.get(Job, job_id)
-            if job.state in ("done", "failed", "cancelled"):
-                return job
-        time.sleep(0.2)
-    raise AssertionError(f"job {job_id} did not finish")
+            return job if job.state in ("done", "failed", "cancelled") else None
+
+    return wait_until(final, f"job {job_id} to finish", timeout_s, every_s=0.2)
 
 
 def test_job_runs_and_reports(setup):
@@ -120,17 +119,24 @@ CHAIN = {
 }
 
 
+def _catalog_with(tmp_path, sessions: dict[str, SessionState]) -> Catalog:
+    """A migrated SQLite catalog holding these sessions in these states."""
+    catalog = Catalog(f"sqlite:///{tmp_path / 'catalog.sqlite'}")
+    catalog.migrate()
+    with catalog.session() as db:
+        for sid, status in sessions.items():
+            db.add(SessionRow(id=sid, device_id="pi", started_at="2026-12-15T10:00:00Z"))
+            db.flush()
+            db.get(SessionRow, sid).status = status
+    return catalog
+
+
 @pytest.fixture()
 def chain(tmp_path, monkeypatch):
     monkeypatch.syspath_prepend(str(HELPERS))
     root = DataRoot(tmp_path).init()
-    catalog = Catalog(f"sqlite:///{tmp_path / 'catalog.sqlite'}")
-    catalog.migrate()
-    with catalog.session() as db:
-        for sid, status in [("s-verified", SessionState.VERIFIED), ("s-bad", SessionState.INVALID)]:
-            db.add(SessionRow(id=sid, device_id="pi", started_at="2026-12-15T10:00:00Z"))
-            db.flush()
-            db.get(SessionRow, sid).status = status
+    catalog = _catalog_with(tmp_path, {"s-verified": SessionState.VERIFIED,
+                                       "s-bad": SessionState.INVALID})  # fmt: skip
     executor = EmbeddedExecutor(catalog, root, CHAIN, workers=1, lease_s=3.0, poll_s=0.2)
     executor.start()
     yield catalog, executor
@@ -188,27 +194,13 @@ GATES["then_hold"] = JobKind("jobhelpers:steps", follows="hold")
 def gated(tmp_path, monkeypatch):
     monkeypatch.syspath_prepend(str(HELPERS))
     root = DataRoot(tmp_path).init()
-    catalog = Catalog(f"sqlite:///{tmp_path / 'catalog.sqlite'}")
-    catalog.migrate()
-    with catalog.session() as db:
-        db.add(SessionRow(id="s-1", device_id="pi", started_at="2026-12-15T10:00:00Z"))
-        db.flush()
-        db.get(SessionRow, "s-1").status = SessionState.VERIFIED
+    catalog = _catalog_with(tmp_path, {"s-1": SessionState.VERIFIED})
     executor = EmbeddedExecutor(catalog, root, GATES, workers=2, lease_s=3.0, poll_s=0.2,
                                 cancel_grace_s=1.0)  # fmt: skip
     executor.start()
     yield catalog, root, executor
     executor.stop()
     catalog.dispose()
-
-
-def _until(predicate, what: str, timeout_s: float = 120.0):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if value := predicate():
-            return value
-        time.sleep(0.1)
-    raise AssertionError(f"timed out waiting for {what}")
 
 
 def _job(catalog: Catalog, job_id: int) -> Job:
@@ -221,13 +213,13 @@ def _job(catalog: Catalog, job_id: int) -> Job:
 def test_killing_a_cancelled_job_does_not_cost_its_neighbour_an_attempt(gated):
     catalog, root, executor = gated
     held, stuck = _queue(catalog, "hold"), _queue(catalog, "stuck")
-    first = _until(lambda: _job(catalog, held).worker, "the held job to start")
-    _until(lambda: _job(catalog, stuck).worker, "the stuck job to start")
+    first = wait_until(lambda: _job(catalog, held).worker, "the held job to start")
+    wait_until(lambda: _job(catalog, stuck).worker, "the stuck job to start")
     assert cancel_job(catalog, root, GATES, stuck) == "cancelling"
-    job = _until(lambda: (j := _job(catalog, stuck)).state == "cancelled" and j, "the kill")
+    job = wait_until(lambda: (j := _job(catalog, stuck)).state == "cancelled" and j, "the kill")
     assert "its worker was killed" in job.message
     # the pool went down with the killed worker: the other job runs again, same attempt
-    again = _until(lambda: (j := _job(catalog, held)).worker not in (None, first) and j,
+    again = wait_until(lambda: (j := _job(catalog, held)).worker not in (None, first) and j,
                    "the held job to start again")  # fmt: skip
     assert again.state == "running" and again.attempts == 1
     cancel_job(catalog, root, GATES, held)
@@ -241,7 +233,7 @@ def test_a_cancelled_job_queues_no_follow_ups(gated):
         late = enqueue(db, "finish_anyway", "s-1").id
     executor.wake()
     for job_id in (hold, late):
-        _until(lambda j=job_id: _job(catalog, j).worker, f"job {job_id} to start")
+        wait_until(lambda j=job_id: _job(catalog, j).worker, f"job {job_id} to start")
         cancel_job(catalog, root, GATES, job_id)
     assert _wait_final(catalog, hold).state == "cancelled"
     done = _wait_final(catalog, late)  # it finished before it could be stopped
