@@ -245,10 +245,10 @@ def _run_orbslam3(ctx, chapters, times, episodes, t0):
     )  # fmt: skip
     summary.resolution = (cfg.settings.width, cfg.settings.height)
     summary.fed_frames = len(fed)
-    summary.maps = run.maps
+    summary.maps = run.attempt.maps
     summary.map_resets = _map_resets(result["state"])
     summary.attempts = attempts
-    loop_s = float(result.get("loop_s", run.seconds))
+    loop_s = float(result.get("loop_s", run.attempt.seconds))
     summary.tracking_fps = len(fed) / loop_s if loop_s > 0 else None
     if "timing" in result:
         t = json.loads(str(result["timing"]))
@@ -270,13 +270,11 @@ class _Run:
     inertial: bool
     traj: Trajectory
     result: dict
-    maps: int
     scale_source: ScaleSource
     world: str
     tag: tuple[int, float | None, float | None]  # sightings, RMS (m), scale
     notes: list[str]
-    seconds: float  # with the child's start and vocabulary load
-    attempt: SlamAttempt
+    attempt: SlamAttempt  # what slam.json says of it (maps, seconds with the child's start)
     fed_tracked: int  # of the frames handed to ORB-SLAM3, those tracked
 
     @property
@@ -323,18 +321,17 @@ def _one_run(ctx, job: ChildJob, work: Path, times, cfg: SlamConfig, k: int) -> 
     notes = [crash] if crash else []
     traj, result = _assemble(work, times, job.inertial, cfg)
     traj, scale_source, world, tag = _world_frame(traj, result, job.inertial, notes)
-    seconds = time.monotonic() - t0
     attempt = SlamAttempt(
         mode=_mode(job.inertial),
         tracked=int(traj.tracked.sum()),
         maps=maps,
         tag_rms_m=tag[1],
-        seconds=seconds,
+        seconds=time.monotonic() - t0,
         note="; ".join(notes) or None,
     )
     fed_tracked = int(traj.tracked[np.asarray(job.frames)].sum())
-    return _Run(work, job.inertial, traj, result, maps, scale_source, world, tag, notes,
-                seconds, attempt, fed_tracked)  # fmt: skip
+    return _Run(work, job.inertial, traj, result, scale_source, world, tag, notes, attempt,
+                fed_tracked)  # fmt: skip
 
 
 def _falls_short(run: _Run, fed: int, cfg: SlamConfig) -> bool:
