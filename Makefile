@@ -32,8 +32,11 @@ postgres:
 		(apt-get update -qq && apt-get install -y -qq postgresql) \
 		|| echo "warning: could not install postgresql; the PostgreSQL tests will skip"
 
+# Two worker processes, a test file each at a time (module fixtures are built once): the
+# suite waits on servers, browsers and child processes about half its time on one core.
+TEST_WORKERS ?= 2
 test: $(STAMP) browser postgres
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile
 
 # LeRobot's own reader for the LeRobot export's read-back test: lerobot 0.4.4 pins
 # torch<2.11 and torchvision<0.26, so it gets its own venv (about 3 min, 8.3 GB, from PyPI).

@@ -21,6 +21,26 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 SHARED_DATA = REPO_ROOT.parent / "shared" / "data"
 
 
+# The longest test files (a minute or more each on 2 cores), run first: `make test` runs two
+# pytest-xdist workers a file at a time, and a long file left for the end would keep one
+# worker busy while the other has nothing left to do.
+LONG_FILES = (
+    "tests/server/pipeline/test_slam.py",
+    "tests/server/trainers/test_learning.py",
+    "tests/device/test_calibrate_latency.py",
+    "tests/server/exports/test_bimanual.py",
+    "tests/server/exports/test_umi.py",
+    "tests/scale/test_ray_executor.py",
+    "tests/server/pipeline/test_sync.py",
+)
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    rank = {name: i for i, name in enumerate(LONG_FILES)}
+    root = config.rootpath
+    items.sort(key=lambda item: rank.get(item.path.relative_to(root).as_posix(), len(rank)))
+
+
 @pytest.fixture(scope="session")
 def shared_data() -> Path:
     if not SHARED_DATA.is_dir():

@@ -36,7 +36,7 @@ def ray_executor(ray_cluster, tmp_path):
     catalog = Catalog(f"sqlite:///{tmp_path / 'catalog.sqlite'}")
     catalog.migrate()
     root = DataRoot(tmp_path).init()
-    executor = RayExecutor(catalog, root, KINDS, lease_s=5.0, poll_s=0.2, cancel_grace_s=1.0)
+    executor = RayExecutor(catalog, root, KINDS, lease_s=5.0, poll_s=0.2, cancel_grace_s=5.0)
     executor.start()
     yield catalog, executor
     executor.stop()

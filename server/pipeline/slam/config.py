@@ -63,6 +63,14 @@ class SlamConfig(BaseModel):
         "tag's sightings above which SLAM runs again (good runs: 0.5-1.5 cm on the tests' "
         "clips); None: never; no rerun when the tag was not seen",
     )
+    confirm_relocalized_m: float | None = Field(
+        0.03,
+        ge=0,
+        description="a stretch tracked after a loss without a table-tag sighting (a "
+        "relocalisation nothing else checks) makes a second ORB-SLAM3 run; where the two "
+        "runs' positions there differ by more than this RMS (m) its frames are marked lost; "
+        "None: never (one run less)",
+    )
     mono_below_tracked: float | None = Field(
         0.8,
         ge=0,

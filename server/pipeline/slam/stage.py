@@ -15,7 +15,7 @@ import json
 import shutil
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -48,9 +48,23 @@ from server.pipeline.slam.config import (
     missing_vocabulary_reason,
 )
 from server.pipeline.slam.imu import imu_problem, imu_rate, load_imu
+from server.pipeline.slam.relocalized import (
+    Stretch,
+    StretchCheck,
+    compare_stretches,
+    drop_stretches,
+    judge_by_tag,
+    relocalized_stretches,
+)
 from server.pipeline.slam.runner import run_child
 from server.pipeline.slam.settings import camera_to_body, write_settings
-from server.pipeline.slam.summary import EpisodeSlam, ScaleSource, SlamAttempt, SlamSummary
+from server.pipeline.slam.summary import (
+    EpisodeSlam,
+    RelocalizedStretch,
+    ScaleSource,
+    SlamAttempt,
+    SlamSummary,
+)
 from server.pipeline.slam.tag import fit_tag_frame
 from server.pipeline.slam.trajectory import (
     STATE_OK,
@@ -248,6 +262,7 @@ def _run_orbslam3(ctx, chapters, times, episodes, t0):
     summary.maps = run.attempt.maps
     summary.map_resets = _map_resets(result["state"])
     summary.attempts = attempts
+    summary.relocalized = run.relocalized
     loop_s = float(result.get("loop_s", run.attempt.seconds))
     summary.tracking_fps = len(fed) / loop_s if loop_s > 0 else None
     if "timing" in result:
@@ -276,6 +291,15 @@ class _Run:
     notes: list[str]
     attempt: SlamAttempt  # what slam.json says of it (maps, seconds with the child's start)
     fed_tracked: int  # of the frames handed to ORB-SLAM3, those tracked
+    by_tag: list[StretchCheck]  # stretches tracked after a loss, judged by the tag
+    unsighted: list[Stretch]  # those without a tag sighting
+    relocalized: list[RelocalizedStretch] = field(default_factory=list)
+
+    @property
+    def frames_off_tag(self) -> int:
+        """Frames of the stretches whose tag sightings disagree with the tag fit."""
+        return sum(c.stretch.last - c.stretch.first + 1 for c in self.by_tag
+                   if c.verdict == "disagrees")  # fmt: skip
 
     @property
     def tag_rms_m(self) -> float | None:
@@ -301,17 +325,53 @@ def _best_run(ctx, job: ChildJob, work: Path, times, cfg: SlamConfig, attempts: 
             break
         runs.append(run)
         attempts.append(run.attempt)
-        if not _disagrees_with_tag(run, cfg):
+        if not _disagrees_with_tag(run, cfg) and not (len(runs) == 1 and run.unsighted):
             break
     best = min(runs, key=_tag_disagreement)
     if len(runs) > 1:
         rms = ", ".join(_cm(r.tag_rms_m) for r in runs)
         best.notes.append(
             f"ORB-SLAM3 ({_mode(job.inertial)}) ran {len(runs)} times (table-tag RMS per run: "
-            f"{rms}; rerun above {_cm(cfg.rerun_above_tag_rms_m)}): kept run "
-            f"{attempts.index(best.attempt) + 1}"
+            f"{rms}; rerun above {_cm(cfg.rerun_above_tag_rms_m)}, or to check a "
+            f"relocalisation): kept run {attempts.index(best.attempt) + 1}"
         )
+    _check_relocalized(best, [r for r in runs if r is not best], job, cfg)
     return best
+
+
+def _check_relocalized(best: _Run, others: list[_Run], job: ChildJob, cfg: SlamConfig) -> None:
+    """Judge the kept run's stretches tracked after a loss (by the tag, else against the
+    next-best run) and mark those that disagree lost (server/pipeline/slam/relocalized.py)."""
+    checks = list(best.by_tag)
+    if best.unsighted and others:
+        other = min(others, key=_tag_disagreement)
+        checks += compare_stretches(best.traj, other.traj, best.unsighted, not job.inertial,
+                                    cfg.confirm_relocalized_m or 0)  # fmt: skip
+    elif best.unsighted:
+        checks += [StretchCheck(s, "unconfirmed", None, "nothing") for s in best.unsighted]
+    if not checks:
+        return
+    checks.sort(key=lambda c: c.stretch.first)
+    bad = [c.stretch for c in checks if c.verdict == "disagrees"]
+    best.traj = drop_stretches(best.traj, bad)
+    best.relocalized = [
+        RelocalizedStretch(
+            first_frame=c.stretch.first,
+            last_frame=c.stretch.last,
+            verdict=c.verdict,
+            by=c.by,
+            rms_m=c.rms_m,
+        )  # fmt: skip
+        for c in checks
+    ]
+    if bad or best.unsighted:
+        told = ", ".join(
+            f"{c.stretch.first}-{c.stretch.last} {c.verdict} by {c.by}"
+            + (f" ({_cm(c.rms_m)})" if c.rms_m is not None else "")
+            for c in checks
+        )
+        lost = f"; {sum(s.last - s.first + 1 for s in bad)} frames marked lost" if bad else ""
+        best.notes.append(f"tracked again after a loss: frames {told}{lost}")
 
 
 def _one_run(ctx, job: ChildJob, work: Path, times, cfg: SlamConfig, k: int) -> _Run:
@@ -320,7 +380,13 @@ def _one_run(ctx, job: ChildJob, work: Path, times, cfg: SlamConfig, k: int) -> 
     maps, crash = run_child(job, work, lambda f, m: ctx.progress(f, m + label), cfg.timeout_s)
     notes = [crash] if crash else []
     traj, result = _assemble(work, times, job.inertial, cfg)
-    traj, scale_source, world, tag = _world_frame(traj, result, job.inertial, notes)
+    traj, scale_source, world, tag, (sighted, residual) = _world_frame(
+        traj, result, job.inertial, notes
+    )
+    stretches = []
+    if cfg.confirm_relocalized_m is not None:
+        stretches = relocalized_stretches(traj, np.asarray(job.frames))
+    by_tag, unsighted = judge_by_tag(stretches, sighted, residual, cfg.confirm_relocalized_m or 0)
     attempt = SlamAttempt(
         mode=_mode(job.inertial),
         tracked=int(traj.tracked.sum()),
@@ -330,8 +396,10 @@ def _one_run(ctx, job: ChildJob, work: Path, times, cfg: SlamConfig, k: int) -> 
         note="; ".join(notes) or None,
     )
     fed_tracked = int(traj.tracked[np.asarray(job.frames)].sum())
-    return _Run(work, job.inertial, traj, result, scale_source, world, tag, notes, attempt,
-                fed_tracked)  # fmt: skip
+    run = _Run(work, job.inertial, traj, result, scale_source, world, tag, notes, attempt,
+               fed_tracked, by_tag, unsighted)  # fmt: skip
+    attempt.frames_off_tag = run.frames_off_tag
+    return run
 
 
 def _falls_short(run: _Run, fed: int, cfg: SlamConfig) -> bool:
@@ -346,7 +414,7 @@ def _better_mode(inertial: _Run, mono: _Run, fed: int, cfg: SlamConfig) -> _Run:
     with the table tag, which gives its scale; else the inertial one."""
     share = f"{inertial.fed_tracked / fed:.1%} vs monocular {mono.fed_tracked / fed:.1%}"
     more = mono.fed_tracked >= inertial.fed_tracked + 0.05 * fed
-    agrees = mono.scale_source == "tag" and not _disagrees_with_tag(mono, cfg)
+    agrees = mono.scale_source == "tag" and not _off_tag(mono, cfg)
     if more and agrees:
         mono.notes.append(f"mono-inertial tracked too little ({share} of the frames fed): kept "
                           "the monocular run, scaled by the table tag")  # fmt: skip
@@ -360,13 +428,19 @@ def _mode(inertial: bool) -> str:
     return "mono-inertial" if inertial else "mono"
 
 
-def _tag_disagreement(run: _Run) -> tuple[bool, float]:
-    return run.tag_rms_m is None, run.tag_rms_m or 0.0
+def _tag_disagreement(run: _Run) -> tuple[bool, int, float]:
+    return run.tag_rms_m is None, run.frames_off_tag, run.tag_rms_m or 0.0
+
+
+def _off_tag(run: _Run, cfg: SlamConfig) -> bool:
+    """The session's tag fit is worse than the rerun limit."""
+    limit = cfg.rerun_above_tag_rms_m
+    return limit is not None and run.tag_rms_m is not None and run.tag_rms_m > limit
 
 
 def _disagrees_with_tag(run: _Run, cfg: SlamConfig) -> bool:
-    limit = cfg.rerun_above_tag_rms_m
-    return limit is not None and run.tag_rms_m is not None and run.tag_rms_m > limit
+    """The tag fit, or a stretch tracked after a loss, disagrees with the tag."""
+    return _off_tag(run, cfg) or run.frames_off_tag > 0
 
 
 def _cm(metres: float | None) -> str:
@@ -422,25 +496,28 @@ def _assemble(work: Path, times: np.ndarray, inertial: bool, cfg: SlamConfig):
 
 
 def _world_frame(traj: Trajectory, result: dict, inertial: bool, notes: list[str]):
-    """Move the trajectory into the table tag's frame when the tag was seen enough."""
+    """Move the trajectory into the table tag's frame when the tag was seen enough; also the
+    tracked frames with a sighting and each one's distance to the fit (m)."""
     idx = result["tag_frame_idx"]
     seen = idx[traj.tracked[idx]] if len(idx) else idx
     default_scale: ScaleSource = "imu" if inertial else "none"
+    none = np.zeros(0, np.int64), np.zeros(0)
     if len(seen) == 0:
         notes.append("table tag not seen in a tracked frame: SLAM's own frame")
-        return traj, default_scale, "slam", (len(idx), None, None)
+        return traj, default_scale, "slam", (len(idx), None, None), none
     T_cam_tag = result["T_cam_tag"][np.isin(idx, seen)]
     tag_pos = np.linalg.inv(T_cam_tag)[:, :3, 3]  # camera positions in the tag frame
     slam_pos = traj.T_wc[seen, :3, 3]
     fit = fit_tag_frame(slam_pos, tag_pos, with_scale=not inertial)
     if fit is None:
         notes.append(f"table tag seen in {len(seen)} tracked frames: too few or too close")
-        return traj, default_scale, "slam", (len(idx), None, None)
+        return traj, default_scale, "slam", (len(idx), None, None), none
     S = np.eye(4)
     S[:3, :3], S[:3, 3] = fit.R, fit.t
     moved = traj.transformed(S, fit.scale)
+    residual = np.linalg.norm(moved.T_wc[seen, :3, 3] - tag_pos, axis=1)  # outliers included
     return moved, default_scale if inertial else "tag", "table_tag", (
-        fit.used, fit.rms_m, fit.scale if not inertial else None)  # fmt: skip
+        fit.used, fit.rms_m, fit.scale if not inertial else None), (seen, residual)  # fmt: skip
 
 
 def _map_resets(states: np.ndarray) -> int:

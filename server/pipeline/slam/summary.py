@@ -25,9 +25,25 @@ class SlamAttempt(BaseModel):
     tracked: int
     maps: int
     tag_rms_m: float | None
+    frames_off_tag: int = Field(
+        0, description="frames tracked after a loss whose tag sightings disagree with the fit"
+    )
     seconds: float
     kept: bool = False
     note: str | None = Field(None, description="how the run ended when not normally")
+
+
+class RelocalizedStretch(BaseModel):
+    """Frames tracked after a loss, judged by the table tag's sightings in them or, without
+    one, against a second ORB-SLAM3 run (docs/slam.md): marked lost when they disagree."""
+
+    first_frame: int
+    last_frame: int
+    verdict: Literal["agrees", "disagrees", "unconfirmed"]
+    by: Literal["tag", "second run", "nothing"]
+    rms_m: float | None = Field(
+        None, description="RMS distance to the tag's sightings, or to the second run (m)"
+    )
 
 
 class SlamSummary(BaseModel):
@@ -58,6 +74,10 @@ class SlamSummary(BaseModel):
     )
     attempts: list[SlamAttempt] = Field(
         default_factory=list, description="every ORB-SLAM3 run, in order (one is kept)"
+    )
+    relocalized: list[RelocalizedStretch] = Field(
+        default_factory=list,
+        description="the kept run's stretches tracked after a loss, and how each was judged",
     )
     episodes: list[EpisodeSlam] = Field(default_factory=list)
     notes: list[str] = Field(default_factory=list)

@@ -128,8 +128,16 @@ def test_tracks_a_rendered_clip_with_small_error(tracked_run):
     assert len(traj) == 300 and list(traj.frame_idx) == list(range(300))
     s = _summary(session)
     assert s.mode == "mono" and s.source == "orbslam3" and "mono" in detail
-    # a second ORB-SLAM3 run only when the first disagreed with the tag by more than 3 cm
-    assert len(s.attempts) == 1 or s.attempts[0].tag_rms_m > 0.03, s.attempts
+    # the tag is in view after the blank: the stretch tracked there is judged by its sightings
+    # (now and then ORB-SLAM3 relocalises 35 cm off while the session's tag fit, which leaves
+    # those sightings out, looks good); a run it disagrees with is run again
+    (after,) = [r for r in s.relocalized if r.first_frame >= BLANK[1]]
+    assert after.by == "tag" and after.verdict in ("agrees", "disagrees"), s.relocalized
+    assert traj.tracked[after.first_frame : after.last_frame + 1].any() == (
+        after.verdict == "agrees")  # fmt: skip
+    first = s.attempts[0]
+    assert len(s.attempts) == 1 or first.tag_rms_m > 0.03 or first.frames_off_tag > 0, s
+    assert [a.kept for a in s.attempts].count(True) == 1
     ep0 = s.episodes[0]
     assert ep0.frames == 136 and ep0.tracked >= 0.95 * ep0.frames, ep0
     truth = clip.tag_frame_truth()
@@ -223,7 +231,9 @@ def test_an_inertial_run_that_lost_its_map_is_replaced_by_a_monocular_one(inerti
     assert kept.mode == "mono" and kept.tracked >= inertial.tracked + 0.05 * s.fed_frames
     assert any("mono-inertial tracked too little" in n for n in s.notes), s.notes
     traj = read_trajectory(session / "derived" / SLAM_TRAJECTORY_CSV)
-    assert traj.tracked[~clip.blank].mean() > 0.85
+    dropped = sum(r.last_frame - r.first_frame + 1 for r in s.relocalized
+                  if r.verdict == "disagrees")  # fmt: skip
+    assert traj.tracked[~clip.blank].sum() + dropped > 0.85 * (~clip.blank).sum()
     rmse, path, _ = ate(np.where(traj.tracked[:, None, None], traj.T_wc, np.nan),
                         clip.tag_frame_truth())  # fmt: skip
     assert rmse < 0.05 * path, f"ATE {rmse:.3f} m over {path:.2f} m"
