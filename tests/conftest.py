@@ -24,14 +24,14 @@ SHARED_DATA = REPO_ROOT.parent / "shared" / "data"
 # The longest test files (a minute or more each on 2 cores), run first: `make test` runs two
 # pytest-xdist workers a file at a time, and a long file left for the end would keep one
 # worker busy while the other has nothing left to do.
-LONG_FILES = (
+LONG_FILES = (  # longest first (pytest --durations=0, summed per file)
     "tests/server/pipeline/test_slam.py",
-    "tests/server/trainers/test_learning.py",
-    "tests/device/test_calibrate_latency.py",
-    "tests/server/exports/test_bimanual.py",
-    "tests/server/exports/test_umi.py",
-    "tests/scale/test_ray_executor.py",
     "tests/server/pipeline/test_sync.py",
+    "tests/server/trainers/test_learning.py",
+    "tests/server/trainers/test_runs.py",
+    "tests/scale/test_ray_executor.py",
+    "tests/scale/test_two_servers.py",
+    "tests/server/test_schemathesis.py",
 )
 
 
