@@ -19,6 +19,7 @@ from server.pipeline.slam.trajectory import STATE_LOST
 from server.pipeline.trajectory import Trajectory
 
 MIN_COMMON = 10  # frames both runs tracked outside the stretches, to put them in one frame
+MIN_SIGHTINGS = 3  # tag sightings in a stretch to judge it by the tag
 
 
 @dataclass(frozen=True)
@@ -33,7 +34,7 @@ class Stretch:
 class StretchCheck:
     stretch: Stretch
     verdict: str  # "agrees", "disagrees", "unconfirmed"
-    rms_m: float | None  # to the tag's sightings, or to the other run over frames both tracked
+    distance_m: float | None  # median to the tag's sightings, or RMS to the other run
     by: str  # "tag", "second run", "nothing"
 
 
@@ -48,17 +49,18 @@ def relocalized_stretches(traj: Trajectory, fed: np.ndarray) -> list[Stretch]:
 def judge_by_tag(
     stretches: list[Stretch], tag_frames: np.ndarray, tag_residual_m: np.ndarray, limit_m: float
 ) -> tuple[list[StretchCheck], list[Stretch]]:
-    """Stretches judged by the table tag's sightings in them (the RMS of their residuals to
-    the session's tag fit, outliers included: the fit leaves a wrong stretch's sightings
-    out), and the stretches without a sighting."""
+    """Stretches judged by the table tag's sightings in them: the median distance of their
+    sightings to the session's tag fit (outliers included: the fit leaves a wrong stretch's
+    sightings out; the median, because a sighting can be an IPPE flip); and the stretches
+    with fewer than `MIN_SIGHTINGS` sightings, left to a second run."""
     checks, unsighted = [], []
     for s in stretches:
         inside = (tag_frames >= s.first) & (tag_frames <= s.last)
-        if not inside.any():
+        if inside.sum() < MIN_SIGHTINGS:
             unsighted.append(s)
             continue
-        rms = float(np.sqrt((tag_residual_m[inside] ** 2).mean()))
-        checks.append(StretchCheck(s, "disagrees" if rms > limit_m else "agrees", rms, "tag"))
+        off = float(np.median(tag_residual_m[inside]))
+        checks.append(StretchCheck(s, "disagrees" if off > limit_m else "agrees", off, "tag"))
     return checks, unsighted
 
 
@@ -84,7 +86,7 @@ def compare_stretches(
             checks.append(StretchCheck(s, "unconfirmed", None, "nothing"))
             continue
         d = np.linalg.norm(moved[sl][seen] - kept.T_wc[sl, :3, 3][seen], axis=1)
-        rms = float(np.sqrt((d**2).mean()))
+        rms = float(np.sqrt((d**2).mean()))  # two runs' positions: no flips to leave out
         verdict = "disagrees" if rms > limit_m else "agrees"
         checks.append(StretchCheck(s, verdict, rms, "second run"))
     return checks

@@ -360,14 +360,14 @@ def _check_relocalized(best: _Run, others: list[_Run], job: ChildJob, cfg: SlamC
             last_frame=c.stretch.last,
             verdict=c.verdict,
             by=c.by,
-            rms_m=c.rms_m,
+            distance_m=c.distance_m,
         )  # fmt: skip
         for c in checks
     ]
     if bad or best.unsighted:
         told = ", ".join(
             f"{c.stretch.first}-{c.stretch.last} {c.verdict} by {c.by}"
-            + (f" ({_cm(c.rms_m)})" if c.rms_m is not None else "")
+            + (f" ({_cm(c.distance_m)})" if c.distance_m is not None else "")
             for c in checks
         )
         lost = f"; {sum(s.last - s.first + 1 for s in bad)} frames marked lost" if bad else ""

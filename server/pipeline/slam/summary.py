@@ -41,8 +41,10 @@ class RelocalizedStretch(BaseModel):
     last_frame: int
     verdict: Literal["agrees", "disagrees", "unconfirmed"]
     by: Literal["tag", "second run", "nothing"]
-    rms_m: float | None = Field(
-        None, description="RMS distance to the tag's sightings, or to the second run (m)"
+    distance_m: float | None = Field(
+        None,
+        description="median distance of its tag sightings to the tag fit, or RMS distance "
+        "to the second run (m)",
     )
 
 

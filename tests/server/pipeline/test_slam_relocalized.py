@@ -40,13 +40,15 @@ def test_stretches_after_a_loss_are_judged_by_the_tag_sightings_in_them():
     stretches = relocalized_stretches(traj, np.arange(100))
     # the first tracked stretch started the map: not a relocalisation
     assert stretches == [Stretch(50, 69), Stretch(75, 99)]
-    # sightings at 10 (the map's own stretch), 60 (4 cm off the fit) and 64 (2 cm)
-    frames, residual = np.array([10, 60, 64]), np.array([0.3, 0.04, 0.02])
+    # sightings at 10 (the map's own stretch); 52-64 in the first relocalised stretch, one of
+    # them an IPPE flip 40 cm off; 80 and 84 in the second (too few to judge it by)
+    frames = np.array([10, 52, 56, 60, 64, 80, 84])
+    residual = np.array([0.3, 0.04, 0.035, 0.40, 0.045, 0.01, 0.01])
     checks, unsighted = judge_by_tag(stretches, frames, residual, limit_m=0.03)
     assert unsighted == [Stretch(75, 99)]
     (check,) = checks
     assert (check.stretch, check.verdict, check.by) == (Stretch(50, 69), "disagrees", "tag")
-    assert abs(check.rms_m - np.sqrt((0.04**2 + 0.02**2) / 2)) < 1e-12
+    assert abs(check.distance_m - 0.0425) < 1e-12  # the median: the flip does not decide
     checks, _ = judge_by_tag(stretches, frames, residual, limit_m=0.05)
     assert checks[0].verdict == "agrees"
 
@@ -73,7 +75,7 @@ def test_a_stretch_where_the_runs_disagree_is_marked_lost_and_one_where_they_agr
         ("agrees", "second run"),
         ("disagrees", "second run"),
     ]
-    assert checks[0].rms_m < 0.02 and 0.25 < checks[1].rms_m < 0.35
+    assert checks[0].distance_m < 0.02 and 0.25 < checks[1].distance_m < 0.35
     out = drop_stretches(kept, [c.stretch for c in checks if c.verdict == "disagrees"])
     assert out.lost[75:].all() and np.isnan(out.T_wc[75:]).all() and (out.state[75:] == 4).all()
     assert np.array_equal(out.lost[:75], kept.lost[:75])
@@ -84,4 +86,4 @@ def test_a_stretch_the_other_run_did_not_track_is_unconfirmed():
     kept = _traj(_path(), _lost((40, 50)))
     other = _traj(_path(), _lost((40, 90)))
     (check,) = compare_stretches(kept, other, [Stretch(50, 99)], with_scale=False, limit_m=0.03)
-    assert (check.verdict, check.by, check.rms_m) == ("unconfirmed", "nothing", None)
+    assert (check.verdict, check.by, check.distance_m) == ("unconfirmed", "nothing", None)
