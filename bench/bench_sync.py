@@ -41,12 +41,21 @@ from synth.gopro_session import (
 DURATIONS_S = (60, 120, 240, 300, 600, 900, 1200, 1500, 1800, 1800)
 HARD_DURATIONS_S = (40, 60, 120, 300, 900, 1800)
 DITHER_FPS = 29.5  # the recorder's sync-camera rate during sync phases (a detuned 30 fps)
+# The card's GoPro's rolling-shutter readout, top row to bottom row: published figures for
+# GoPro 60 fps modes are 14.8 ms (HERO3+ Black 1080p60, Deshaker's rolling-shutter table)
+# and 16.9 ms (HERO4 Black 2.7K 59.94, a Gyroflow lens profile estimated from footage)
+HARD_READOUT_S = 0.015
+Mode = tuple[bool, bool]  # (use the timing field's rows, read a rolling shutter's row bands)
+DEFAULT: Mode = (False, True)  # the stage's own way
+MODE_NAMES = {(False, False): "global-shutter model", (False, True): "row bands",
+              (True, True): "row bands + timing field"}  # fmt: skip
 
 
 def hard_fields(seed: int, **overrides) -> dict:
     """The card's conditions (issue 12): a 30 fps sync camera with a 10 ms exposure, a
     59.94-60.02 Hz display drawing each change at its next refresh after ~1.5 ms of timer
-    jitter, a GoPro whose exposure the aligner is not told, 6 s phases."""
+    jitter, a GoPro whose exposure the aligner is not told, 6 s phases, a GoPro with a
+    rolling shutter (HARD_READOUT_S)."""
     rng = np.random.default_rng(seed)
     fields = {
         "pi_fps": 30.0,
@@ -54,19 +63,20 @@ def hard_fields(seed: int, **overrides) -> dict:
         "display_hz": float(rng.uniform(59.94, 60.02)),
         "display_jitter_s": 0.0015,
         "gopro_shutter_tagged": False,
+        "gopro_readout_s": HARD_READOUT_S,
     }
     return fields | overrides
 
 
 def session_errors_ms(
-    root: Path, spec: SessionSpec, field_modes: tuple[bool, ...] = (False,)
+    root: Path, spec: SessionSpec, modes: tuple[Mode, ...] = (DEFAULT,)
 ) -> list[tuple[float, dict] | SyncError]:
-    """Per way of aligning (with or without the timing field's rows): the session's error."""
+    """Per way of aligning (`Mode`): the session's error."""
     session = generate_session(root, spec)
     out: list[tuple[float, dict] | SyncError] = []
-    for use_field in field_modes:
+    for use_field, rolling in modes:
         try:
-            result = run_sync(session.session_dir, use_field=use_field)
+            result = run_sync(session.session_dir, use_field=use_field, rolling=rolling)
         except SyncError as exc:
             out.append(exc)
             continue
@@ -85,6 +95,7 @@ def _error(session, result) -> tuple[float, dict]:
         "sd_ms": result.uncertainty_ms,
         "width_ms": result.feasible_width_ms,
         "gp_exposure_ms": result.gopro.exposure_s * 1e3,
+        "gp_readout_ms": (result.gopro.readout_s or 0.0) * 1e3,
         "field": result.sync_camera.field_changes,
     }
     return float(np.abs(err).max()), info
@@ -97,12 +108,12 @@ def accuracy(
     label: str = "",
     durations: tuple[int, ...] = DURATIONS_S,
     hard: bool = False,
-    field_modes: tuple[bool, ...] = (False,),
+    modes: tuple[Mode, ...] = (DEFAULT,),
     **spec_fields,
-) -> dict[bool, list[float]]:
-    """Errors per seed for each of `field_modes` (aligned with / without the field's rows)."""
+) -> dict[Mode, list[float]]:
+    """Errors per seed for each of `modes` (the aligner's ways, `Mode`)."""
     rng = np.random.default_rng(2026)
-    errors: dict[bool, list[float]] = {m: [] for m in field_modes}
+    errors: dict[Mode, list[float]] = {m: [] for m in modes}
     with tempfile.TemporaryDirectory() as tmp:
         for k in range(seeds):
             fields = hard_fields(100 + k, **spec_fields) if hard else spec_fields
@@ -118,9 +129,9 @@ def accuracy(
                 dense_only_in_phases=True,
                 **fields,
             )
-            got = session_errors_ms(Path(tmp) / str(k), spec, field_modes)
-            for mode, res in zip(field_modes, got, strict=True):
-                how = "field" if mode else "no field"
+            got = session_errors_ms(Path(tmp) / str(k), spec, modes)
+            for mode, res in zip(modes, got, strict=True):
+                how = MODE_NAMES[mode]
                 if isinstance(res, SyncError):
                     print(f"  {label}seed {spec.seed} ({how}): refused: {res}")
                     errors[mode].append(float("inf"))
@@ -132,7 +143,8 @@ def accuracy(
                     f"{info['drift_true']:+6.1f} ppm (est {info['drift_est']:+6.1f}): "
                     f"{info['matches']} matches, max error {e:.3f} ms "
                     f"(reported sd {info['sd_ms']:.2f} ms, feasible width {info['width_ms']:.1f} "
-                    f"ms, GoPro exposure {info['gp_exposure_ms']:.2f} ms)",
+                    f"ms, GoPro exposure {info['gp_exposure_ms']:.2f} ms, readout "
+                    f"{info['gp_readout_ms']:.2f} ms)",
                     flush=True,
                 )
     return errors
@@ -186,12 +198,15 @@ def throughput(seconds: float) -> None:
         print(f"  ratio: {f / d:.2f} of decode speed (goal >= 0.7)")
 
 
-def hard_table(seeds: int, dither_fps: float | None) -> None:
-    """The card's conditions: the sync camera at 30 fps or detuned in sync phases, each
-    aligned with the marker's blends alone and with the timing field too."""
+def hard_table(
+    seeds: int, dither_fps: float | None, readout_s: float, modes: tuple[Mode, ...]
+) -> None:
+    """The card's conditions: the sync camera at 30 fps or detuned in sync phases, the GoPro
+    with a `readout_s` rolling shutter (0: global), each session aligned in every `modes`."""
     rates = (None, DITHER_FPS) if dither_fps is None else (dither_fps,)
     for fps in rates:
         what = "30 fps throughout" if fps is None else f"{fps:g} fps in sync phases"
+        what += f", GoPro readout {readout_s * 1e3:g} ms"
         print(f"accuracy, card's conditions (30 fps / ~60 Hz, 6 s phases), sync camera {what}:")
         errors = accuracy(
             6.0,
@@ -199,11 +214,12 @@ def hard_table(seeds: int, dither_fps: float | None) -> None:
             durations=HARD_DURATIONS_S,
             hard=True,
             label="card ",
-            field_modes=(False, True),
+            modes=modes,
             pi_sync_fps=fps,
+            gopro_readout_s=readout_s,
         )
-        summarize(f"card's conditions, {what}, marker blends only", errors[False])
-        summarize(f"card's conditions, {what}, + timing field", errors[True])
+        for mode in modes:
+            summarize(f"card's conditions, {what}, {MODE_NAMES[mode]}", errors[mode])
 
 
 MEMORY_PHASES_S = (15.0, 60.0)  # s of markers per phase; two phases, nothing between
@@ -300,6 +316,13 @@ def main(argv: list[str] | None = None) -> None:
         help="only this sync-camera rate during sync phases in the card's-conditions table",
     )
     ap.add_argument(
+        "--readout-ms",
+        type=float,
+        default=HARD_READOUT_S * 1e3,
+        help="the card's-conditions GoPro's rolling-shutter readout (0: a global shutter)",
+    )
+    ap.add_argument("--field", action="store_true", help="also align with the timing field's rows")
+    ap.add_argument(
         "--memory", action="store_true", help="also: the sync stage's peak memory, two lengths"
     )
     ap.add_argument(
@@ -310,20 +333,21 @@ def main(argv: list[str] | None = None) -> None:
     args = ap.parse_args(argv if argv is not None else [])
     t0 = time.perf_counter()
     if not args.skip_accuracy and args.hard_seeds:
-        hard_table(args.hard_seeds, args.dither_fps)
+        modes = ((False, False), (False, True)) + (((True, True),) if args.field else ())
+        hard_table(args.hard_seeds, args.dither_fps, args.readout_ms * 1e-3, modes)
     if not args.skip_accuracy and not args.skip_easy:
         phase = 10.0 if args.quick else 15.0
         print(f"accuracy, start + end sync phases of {phase:.0f} s:")
-        summarize(f"start+end phases {phase:.0f} s", accuracy(phase, 10)[False])
+        summarize(f"start+end phases {phase:.0f} s", accuracy(phase, 10)[DEFAULT])
         if not args.quick:
             print("accuracy, start + end sync phases of 6 s:")
-            summarize("start+end phases 6 s", accuracy(6.0, 10)[False])
+            summarize("start+end phases 6 s", accuracy(6.0, 10)[DEFAULT])
             print("accuracy, start phase only (15 s; drift unknown, so it grows with length):")
-            summarize("start phase only", accuracy(15.0, 4, end_phase=False, label="1ph ")[False])
+            summarize("start phase only", accuracy(15.0, 4, end_phase=False, label="1ph ")[DEFAULT])
     if args.refresh:
         for fps in (30.0, 27.0):
             print(f"accuracy, display refresh 60 Hz, sync camera {fps:.0f} fps, 15 s phases:")
-            errors = accuracy(15.0, 4, durations=(300,), display_hz=60.0, pi_fps=fps)[False]
+            errors = accuracy(15.0, 4, durations=(300,), display_hz=60.0, pi_fps=fps)[DEFAULT]
             summarize(f"60 Hz display, {fps:.0f} fps sync camera", errors)
     if args.memory:
         print("memory, markers throughout (GoPro 640x480 59.94 fps, sync camera 640x480 30 fps):")

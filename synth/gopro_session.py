@@ -113,13 +113,25 @@ class ScreenView:
         )
         return cv2.GaussianBlur(warped, (0, 0), self.blur) if self.blur > 0 else warped
 
-    def frame(self, t0_ns: int, t1_ns: int) -> np.ndarray:
-        """Grey image of an exposure over [t0, t1) session time."""
-        bounds = [t0_ns, *self.screen.state_changes_between(t0_ns + 1, t1_ns), t1_ns]
+    def frame(self, t0_ns: int, t1_ns: int, readout_ns: int = 0) -> np.ndarray:
+        """Grey image of an exposure over [t0, t1) session time.
+
+        With `readout_ns` (a rolling shutter), image row r is exposed over
+        [t0, t1) + readout_ns r / height: each row integrates the screen over its own window
+        (0: a global shutter, every row over [t0, t1)).
+        """
+        h = self.size[1]
+        shift = readout_ns * np.arange(h) / h  # each row's delay (ns)
+        bounds = [t0_ns, *self.screen.state_changes_between(t0_ns + 1, t1_ns + readout_ns)]
+        bounds.append(t1_ns + readout_ns)
+        exposure = max(1, t1_ns - t0_ns)
         img = np.zeros(self.size[::-1], np.float32)
         for a, b in zip(bounds[:-1], bounds[1:], strict=True):
-            w = (b - a) / max(1, t1_ns - t0_ns)
-            img += np.float32(w) * self._base(self.screen.state_at(a))
+            # overlap of [a, b) with each row's window [t0 + shift, t1 + shift)
+            w = np.clip(np.minimum(b, t1_ns + shift) - np.maximum(a, t0_ns + shift), 0, None)
+            if np.any(w > 0):
+                w = (w / exposure).astype(np.float32)[:, None]
+                img += w * self._base(self.screen.state_at(a))
         code = 255 * np.power(np.clip(img, 0, 1), 1 / GAMMA)
         code += self.noise[int(self.rng.integers(len(self.noise)))]
         return np.clip(code + 0.5, 0, 255).astype(np.uint8)
@@ -222,11 +234,14 @@ def gopro_frames(
     keep: list[tuple[int, int]] | None = None,
     scene: Scene | None = None,
     field: bool = True,
+    readout_s: float = 0.0,
 ) -> Iterator[tuple[int, np.ndarray]]:
     """(index, image) of GoPro frames whose session time is in one of `keep` (all if None).
 
     Away from the sync phases (0.3 s margin) `scene`, if given, draws the frame instead.
     Without `field` the screen shows no timing field (the page before it had one).
+    `readout_s`: the rolling shutter's readout, top row to bottom row (0: global shutter);
+    a frame's time is its top row's start of exposure.
     """
     view = ScreenView(screen, size, seed, field=field)
     phases = _phase_spans(screen)
@@ -238,7 +253,8 @@ def gopro_frames(
         if scene is not None and not any(a <= t0 < b for a, b in phases):
             yield i, scene(t0)
         else:
-            yield i, view.frame(t0, t0 + round(exposure_s * clock.scale * 1e9))
+            e_ns, r_ns = (round(x * clock.scale * 1e9) for x in (exposure_s, readout_s))
+            yield i, view.frame(t0, t0 + e_ns, r_ns)
 
 
 def render_gopro_clip(
@@ -289,6 +305,7 @@ class SessionSpec:
     gopro_size: tuple[int, int] = (320, 240)
     gopro_fps: float = 59.94
     gopro_exposure_s: float = 1 / 240
+    gopro_readout_s: float = 0.0  # rolling shutter, top to bottom row (0: global shutter)
     chapter_frames: int | None = None
     pi_size: tuple[int, int] = (320, 240)
     pi_fps: float = 30.0
@@ -322,7 +339,10 @@ class SyntheticSession:
     shown: ShowsState | None = None  # the screen as displayed (refresh-drawn), None: `screen`
 
     def true_session_ns(self, gopro_s: np.ndarray) -> np.ndarray:
-        return self.clock.offset_ns + self.clock.scale * np.asarray(gopro_s) * 1e9
+        """Session time at which the exposure of the frame's middle row starts (what sync.json
+        maps GoPro video time to; with a global shutter, every row's)."""
+        mid = np.asarray(gopro_s) + self.spec.gopro_readout_s / 2
+        return self.clock.offset_ns + self.clock.scale * mid * 1e9
 
 
 @dataclass(frozen=True)
@@ -489,6 +509,7 @@ def generate_session(root: Path, spec: SessionSpec) -> SyntheticSession:
         keep=spans,
         scene=spec.scene,
         field=spec.timing_field,
+        readout_s=spec.gopro_readout_s,
     )
     write_gopro_chapters(
         frames,

@@ -51,6 +51,12 @@ PHASE_WARN_Z = 3.0  # a phase this many sds off the mapping gets a warning
 PHASE_REFUSE_Z = 6.0  # ...and this many, and PHASE_REFUSE_MS, refuses the fit
 PHASE_REFUSE_MS = 5.0
 PHASE_SD_FLOOR_MS = 0.25  # the per-phase sd is never taken smaller (grid, bracket noise)
+# A GoPro's rolling-shutter readout when its blends cannot tell it (docs/benchmarks.md,
+# "Alignment"): published figures for GoPro 60 fps modes run from ~8 to ~17 ms (HERO3+
+# 1080p60 14.8 ms, Deshaker's table; HERO4 Black 2.7K 59.94 16.9 ms, a Gyroflow lens
+# profile), taken as uniform over [8, 17] ms: mean and sd
+READOUT_PRIOR_S = 0.0125
+READOUT_PRIOR_SD_S = 0.0026
 
 
 class SyncError(ValueError):
@@ -92,6 +98,13 @@ class CameraSummary(BaseModel):
     field_changes: int = Field(
         default=0, description="changes bracketed with the timing field beside the marker too"
     )
+    readout_s: float | None = Field(
+        default=None,
+        description="rolling-shutter readout (top row to bottom row) its blends were read "
+        "with, row band by row band; 0: none seen (a global shutter, or no blends to tell); "
+        "None: not modelled (the sync camera: its times are moved to its middle row)",
+    )
+    readout_source: str = Field(default="", description="where readout_s comes from")
 
 
 class SyncFit(BaseModel):
@@ -182,7 +195,11 @@ def gopro_exposure_s(chapters: list[Chapter]) -> Exposure:
 
 
 def _summary(
-    frames: FrameIds, changes: Changes, exposure: Exposure, field_changes: int
+    frames: FrameIds,
+    changes: Changes,
+    exposure: Exposure,
+    field_changes: int,
+    readout: tuple[float, str] | None = None,
 ) -> CameraSummary:
     return CameraSummary(
         frames=len(frames.ids),
@@ -191,10 +208,12 @@ def _summary(
         exposure_s=exposure[1],
         exposure_source=exposure[2],
         field_changes=field_changes,
+        readout_s=None if readout is None else readout[0],
+        readout_source="" if readout is None else readout[1],
     )
 
 
-def run_sync(session_dir: Path, use_field: bool = False) -> SyncResult:
+def run_sync(session_dir: Path, use_field: bool = False, rolling: bool = True) -> SyncResult:
     """Detect, match and fit; write `derived/sync.json`. Raises SyncError to refuse."""
     raw = Path(session_dir) / "raw"
     manifest = read_manifest(raw)
@@ -215,7 +234,7 @@ def run_sync(session_dir: Path, use_field: bool = False) -> SyncResult:
     pi_frames = replace(pi_frames, times=pi_frames.times + shift_ns)
     gp_frames = detect_gopro(chapters, spill_dir=work)
     end_s = chapters[-1].start_s + chapters[-1].duration_s
-    result = align(pi_frames, gp_frames, pi_exposure, gp_exposure, end_s, use_field)
+    result = align(pi_frames, gp_frames, pi_exposure, gp_exposure, end_s, use_field, rolling)
     result.gopro_files = [p.name for p in paths]
     save_model(work / SYNC_JSON, result)
     return result
@@ -233,13 +252,16 @@ def align(
     gp_exposure: Exposure,
     video_end_s: float | None = None,
     use_field: bool = False,
+    rolling: bool = True,
 ) -> SyncResult:
     """The mapping from per-frame ids of both cameras (pure; raises SyncError).
 
     `video_end_s`: where the GoPro video ends (default: its last frame given), for the
     uncertainty at the far end. The frames' ramp (beside the marker) linearises their
     blends; `use_field` also takes the timing field's rows (measured, not kept: see
-    docs/benchmarks.md, "Alignment").
+    docs/benchmarks.md, "Alignment"). With `rolling`, a GoPro whose blends change with the
+    row (a rolling shutter) is read band by band at the readout they show; without, as a
+    global shutter (the aligner before it, kept measurable).
     """
     pi_frames = distrust_bad_timestamps(pi_frames)
     ref_ns = int(pi_frames.times[0])
@@ -254,15 +276,24 @@ def align(
         pi, pi_field = blends.at(pi_exposure[0]), blends.field_changes
     gp = sync_fit.extract_changes(gp_frames.times, gp_frames.ids, gp_exposure[:2])
     _require_phase(pi_frames, gp_frames, pi, gp)
+    gp_readout, ratio = None, None
     if gp_frames.thumbs is not None:
         if gp_exposure[0] != gp_exposure[1] and len(gp_frames.times) > 2:
             period = float(np.median(np.diff(gp_frames.times)))  # the clip may have gaps
             gp_exposure = (0.0, min(gp_exposure[1], period), gp_exposure[2])
+        readings = _readings(gp_frames, use_field)
+        ratio = sync_exposure.readout_ratio(gp_frames, readings) if rolling else None
         blends = sync_exposure.blend_changes(
-            gp_frames, _readings(gp_frames, use_field), exposure_max_s=gp_exposure[1]
+            gp_frames,
+            readings,
+            exposure_max_s=gp_exposure[1],
+            readout_ratio=None if ratio is None else ratio[0],
         )
-        gp, gp_exposure = _blend_brackets(pi, blends, gp_exposure)
+        gp, gp_exposure = _blend_brackets(
+            pi, blends, gp_exposure, None if ratio is None else ratio[0]
+        )
         gp_field = blends.field_changes
+        gp_readout = _readout(ratio, gp_exposure[0])
     matches, n_seen = _robust_matches(pi, gp)
     estimate_scale = _spans_drift(matches)
     try:
@@ -282,7 +313,7 @@ def align(
     phases = phase_offsets(matches.take(fit.inliers), fit.mapping)
     warnings = (
         refresh_lock_warnings(pi_frames)
-        + gopro_lock_warnings(gp_frames, len(gp))
+        + gopro_lock_warnings(gp_frames, len(gp), None if ratio is None else ratio[0])
         + phase_disagreement(phases)
     )
     return _result(
@@ -298,7 +329,17 @@ def align(
         phase_spread_ms=max(p.offset_ms for p in phases) - min(p.offset_ms for p in phases),
         drift_unknown_error_ms=None if estimate_scale else _drift_unknown_ms(matches, t_end),
         sync_camera=_summary(pi_frames, pi, pi_exposure, pi_field),
-        gopro=_summary(gp_frames, gp, gp_exposure, gp_field),
+        gopro=_summary(gp_frames, gp, gp_exposure, gp_field, gp_readout),
+    )
+
+
+def _readout(ratio: tuple[float, int] | None, exposure_s: float) -> tuple[float, str]:
+    """The GoPro's readout for its summary: rho times its exposure, or none seen."""
+    if ratio is None:
+        return 0.0, "none seen: no blend fraction that changes with the row"
+    rho, n = ratio
+    return rho * exposure_s, (
+        f"estimated: {rho:.2f} exposures, from the row slope of the blends in {n} frames"
     )
 
 
@@ -308,27 +349,45 @@ def _readings(frames: FrameIds, use_field: bool) -> sync_field.FieldReadings:
 
 
 def _blend_brackets(
-    pi: Changes, blends: sync_exposure.BlendChanges, exposure: Exposure
+    pi: Changes,
+    blends: sync_exposure.BlendChanges,
+    exposure: Exposure,
+    readout_ratio: float | None = None,
 ) -> tuple[Changes, Exposure]:
     """The GoPro's changes bracketed by its blends (see `sync_exposure`), at its exposure,
-    or, when that is unknown, at the exposure the blends say."""
+    or, when that is unknown, at the exposure the blends say. With a rolling shutter
+    (`readout_ratio` R / e), the readout prior (READOUT_PRIOR_S) joins the blends' fit
+    as e = R / rho: it decides where the blends alone cannot (a GoPro locked to the display)."""
     if exposure[0] == exposure[1]:
         return blends.at(exposure[0]), exposure
     longest_s = exposure[1]
-    if blends.blended < MIN_BLENDS:
+    prior = None
+    if readout_ratio is not None:
+        rho = abs(readout_ratio)
+        prior = (min(READOUT_PRIOR_S / rho, longest_s), READOUT_PRIOR_SD_S / rho)
+    if blends.blended < MIN_BLENDS and prior is None:
         e = longest_s / 2  # the exposure cannot be told from the offset: take the middle
         return blends.at(e), (e, e, f"unknown: {blends.blended} blended changes, half a frame")
-    guess = blends.at(longest_s / 2)
+    with_prior = "" if prior is None else " and the readout prior"
+    if blends.blended < MIN_BLENDS:
+        e = prior[0]
+        return blends.at(e), (e, e, f"from the readout prior ({blends.blended} blended changes)")
+    guess = blends.at(longest_s / 2 if prior is None else prior[0])
     matches, _ = _robust_matches(pi, guess)
     try:
         first = sync_fit.fit_intervals(matches, _spans_drift(matches), JITTER_TOL_S)
         ip, ig = sync_exposure.matched(pi, guess, matches.take(first.inliers))
-        e = sync_exposure.fit_exposure(pi, ip, blends, ig, longest_s)
+        # with the prior the fit is never degenerate: every matched bracket takes part,
+        # weighted by its width
+        narrow = sync_exposure.NARROW_S if prior is None else np.inf
+        e = sync_exposure.fit_exposure(pi, ip, blends, ig, longest_s, prior, narrow)
+        if e is None and prior is not None:
+            e, with_prior = prior[0], " (too few: from the readout prior)"
         if e is None:
             e = sync_exposure.estimate_exposure(pi, ip, blends, ig, longest_s, longest_s / 2)
     except (FitError, ValueError) as exc:
         raise SyncError(f"the GoPro's exposure could not be estimated: {exc}") from exc
-    return blends.at(e), (e, e, f"estimated from {blends.blended} blended changes")
+    return blends.at(e), (e, e, f"estimated from {blends.blended} blended changes{with_prior}")
 
 
 def phase_offsets(m: Matches, mapping: sync_fit.Mapping) -> list[PhaseOffset]:
@@ -373,13 +432,16 @@ def phase_disagreement(phases: list[PhaseOffset]) -> list[str]:
     return out
 
 
-def gopro_lock_warnings(gp_frames: FrameIds, n_changes: int) -> list[str]:
+def gopro_lock_warnings(
+    gp_frames: FrameIds, n_changes: int, readout_ratio: float | None = None
+) -> list[str]:
     """A warning when hardly any GoPro frame shows a blend: its frames are locked to the
     display's refresh (e.g. 59.94 fps against 59.94 Hz), so every change falls at the same
-    phase of its frames and its brackets do not narrow."""
+    phase of its frames and its brackets do not narrow. With a rolling shutter
+    (`readout_ratio`, see `sync_exposure.readout_ratio`) a blend in any band of rows counts."""
     if gp_frames.thumbs is None or n_changes == 0:
         return []
-    blended = sync_exposure.blend_changes(gp_frames).blended
+    blended = sync_exposure.blend_changes(gp_frames, readout_ratio=readout_ratio).blended
     if blended >= max(MIN_BLENDS, GOPRO_LOCK_FRACTION * n_changes):
         return []
     return [
@@ -564,7 +626,7 @@ def _run(ctx: StageContext) -> str:
 
 STAGE = Stage(
     name="sync",
-    version=4,  # 4: blends linearised by the ramp, timestamps moved per the manifest
+    version=5,  # 5: a rolling shutter's row bands, readout in sync.json; 4: ramp, timestamps
     run=_run,
     inputs=session_inputs,
     outputs=(SYNC_JSON,),

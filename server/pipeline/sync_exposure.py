@@ -20,6 +20,7 @@ estimate. Without blends, e and the offset cannot be told apart.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -108,16 +109,38 @@ def _fraction(img: np.ndarray, old: np.ndarray, d: np.ndarray) -> float:
     return float(np.clip(np.dot(img.ravel() - old, d) / dd, 0, 1))
 
 
+def _straddles(frames: FrameIds) -> Iterator[tuple[int, int, int, int]]:
+    """(p, q, ref_o, ref_n) of every id change: the last frame with the old id, the first
+    with the new one (every frame between decoded), and the pure frames either side that
+    serve as the old and the new marker's looks."""
+    ids, t, th = frames.ids, frames.times, frames.thumbs
+    assert th is not None
+    n_frames = len(ids)
+    seen = np.flatnonzero(ids != NO_ID)
+    for p, q in zip(seen[:-1], seen[1:], strict=True):
+        if ids[p] == ids[q] or t[q] - t[p] > MAX_GAP_S:
+            continue
+        if any(j not in th for j in range(p, q + 1)):
+            continue  # a frame between them was not decoded
+        ref_o = p - 1 if p > 0 and ids[p - 1] == ids[p] else p
+        ref_n = q + 1 if q + 1 < n_frames and ids[q + 1] == ids[q] else q
+        yield int(p), int(q), int(ref_o), int(ref_n)
+
+
 def blend_changes(
     frames: FrameIds,
     readings: FieldReadings = NO_FIELD,
     exposure_max_s: float = np.inf,
     pulse_s: float = PULSE_S,
+    readout_ratio: float | None = None,
 ) -> BlendChanges:
     """Exposure-linear brackets of every id change (the changes `extract_changes` takes).
 
     `readings`: the timing field's fractions by frame (none: the marker's blends alone);
     they are used only while the exposure cannot exceed the pulse (`exposure_max_s`).
+    `readout_ratio`: the camera's rolling-shutter readout over its exposure (R / e, see
+    `readout_ratio`); with it, each frame's marker is read as bands of rows, each with its
+    own exposure window (the timing field's rows are then left out). None: a global shutter.
     """
     if frames.thumbs is None:
         raise ValueError("blend brackets need the frames' thumbnails")
@@ -127,18 +150,22 @@ def blend_changes(
     use_field = bool(readings.fraction) and exposure_max_s <= pulse_s * 1.01  # a 59.94 fps frame
     period = float(np.median(np.diff(t))) if n_frames > 2 else pulse_s
     after = int(np.ceil(pulse_s / period)) + 1 if period > 0 else 0
-    seen = np.flatnonzero(ids != NO_ID)
     lo_rows: list[tuple[int, float, float, bool]] = []
     hi_rows: list[tuple[int, float, float, bool]] = []
     points: list[tuple[int, float, float, bool]] = []
     olds, news, blended, with_field = [], [], 0, 0
-    for p, q in zip(seen[:-1], seen[1:], strict=True):
-        if ids[p] == ids[q] or t[q] - t[p] > MAX_GAP_S:
+    for p, q, ref_o, ref_n in _straddles(frames):
+        if readout_ratio is not None:  # a rolling shutter: each band of rows on its own
+            got = _rolling_rows(frames, readings, (p, q, ref_o, ref_n), readout_ratio)
+            if got is None:
+                continue
+            i = len(olds)
+            for rows, new in zip((lo_rows, hi_rows, points), got[:3], strict=True):
+                rows += [(i, t[j], w, False) for j, w in new]
+            blended += got[3]
+            olds.append(ids[p])
+            news.append(ids[q])
             continue
-        if any(not has(j) for j in range(p, q + 1)):
-            continue  # a frame between them was not decoded
-        ref_o = p - 1 if p > 0 and ids[p - 1] == ids[p] else p
-        ref_n = q + 1 if q + 1 < n_frames and ids[q + 1] == ids[q] else q
         window = [q + k for k in range(1, after + 1)
                   if q + k < n_frames and has(q + k) and ids[q + k] in (ids[q], NO_ID)
                   and t[q + k] - t[q] <= pulse_s + 1.5 * period]  # fmt: skip
@@ -185,6 +212,178 @@ def blend_changes(
     )  # fmt: skip
 
 
+# --- a rolling shutter ------------------------------------------------------------------
+# Row r of a frame (of H rows) is exposed over [s + R (r / H - 1/2), ... + e]: the frame's
+# time s is its middle row's start of exposure, R the readout (top row to bottom row). A
+# change at c shows in row r as the fraction clip(1 + rho v - u, 0, 1) of the new marker,
+# with v = r / H - 1/2, rho = R / e and u = (c - s) / e: within one frame the fraction
+# climbs with the row at the slope rho wherever the change fell inside that row's window.
+# Measured per band of rows, that slope gives rho from the GoPro's own frames; with rho,
+# each frame's bands say where c fell in units of e (an interval of u), which is a row
+# `c >= s + e u_lo` or `c <= s + e u_hi` exactly as a whole-marker blend gives.
+
+BAND_ROWS = 3  # thumbnail rows per band (1/40 of a 4:3 thumbnail's height)
+BAND_MIN_PX = 12  # changed pixels a band needs to be read
+CHANGED = 0.25  # a pixel changed when |new - old| is this fraction of the largest change
+BAND_SD = 0.06  # error of a band's blend fraction (noise, compression, the ramp)
+BAND_DCHI2 = 9.0  # a frame's interval of u: where the bands' chi^2 is within this of its min
+MIN_SLOPE_BANDS = 3  # blended bands a frame needs to measure the slope
+MIN_SLOPE_FRAMES = 5  # frames with a slope needed to estimate rho
+RATIO_MIN = 0.25  # |rho| below this (or within 4 standard errors of 0): a global shutter
+U_STEP = 0.004  # grid of u (in exposures) the bands' chi^2 is evaluated on
+
+
+@dataclass(frozen=True)
+class Bands:
+    """One frame's bands of changed pixels: rows [v0, v1) (fractions of the height about
+    the middle, -1/2 .. 1/2) and the fraction of the new marker each shows."""
+
+    v0: np.ndarray
+    v1: np.ndarray
+    a: np.ndarray
+
+    @property
+    def v(self) -> np.ndarray:
+        return (self.v0 + self.v1) / 2
+
+    def blended(self) -> np.ndarray:
+        return (self.a >= PURE) & (self.a <= 1 - PURE)
+
+
+def _band_fractions(
+    frames: FrameIds, readings: FieldReadings, change: tuple[int, int, int, int]
+) -> dict[int, Bands]:
+    """Bands of every frame p..q of one change (the field's pixels left out), every frame
+    read through the old pure frame's ramp: the ramp does not change within a change, and a
+    frame whose rows show two markers can be detected with wrong corners, so its own ramp
+    reading is not to be trusted."""
+    p, q, ref_o, ref_n = change
+    th = frames.thumbs
+    assert th is not None
+    shape = th[ref_o].shape
+    mask = readings.field_mask(ref_o, shape)
+    keep = np.ones(th[ref_o].size, bool) if mask is None else mask.ravel()
+
+    def pixels(j: int) -> np.ndarray:
+        return readings.linearize(ref_o, th[j]).ravel()[keep]
+
+    old = pixels(ref_o)
+    d = pixels(ref_n) - old
+    if not d.size or not np.any(d):
+        return {}
+    changed = np.abs(d) >= CHANGED * np.abs(d).max()
+    band = (np.flatnonzero(keep) // shape[1])[changed] // BAND_ROWS
+    n_bands = -(-shape[0] // BAND_ROWS)
+    count = np.bincount(band, minlength=n_bands)
+    dd = np.bincount(band, d[changed] ** 2, minlength=n_bands)
+    ok = (count >= BAND_MIN_PX) & (dd > 0)
+    k = np.flatnonzero(ok)
+    v0 = k * BAND_ROWS / shape[0] - 0.5
+    v1 = np.minimum((k + 1) * BAND_ROWS, shape[0]) / shape[0] - 0.5
+    out = {}
+    for j in range(p, q + 1):
+        x = pixels(j)
+        num = np.bincount(band, (x - old)[changed] * d[changed], minlength=n_bands)
+        out[j] = Bands(v0, v1, np.clip(num[ok] / dd[ok], 0, 1))
+    return out
+
+
+def _slope(b: Bands) -> float | None:
+    """The fraction's slope over the rows of one frame's blended bands (None: too few)."""
+    sel = b.blended()
+    if sel.sum() < MIN_SLOPE_BANDS:
+        return None
+    v, a = b.v[sel], b.a[sel]
+    vv = float(np.sum((v - v.mean()) ** 2))
+    return float(np.sum((v - v.mean()) * (a - a.mean())) / vv) if vv > 0 else None
+
+
+def readout_ratio(frames: FrameIds, readings: FieldReadings = NO_FIELD) -> tuple[float, int] | None:
+    """(rho = R / e, frames it was measured in) from the slope of the blend fraction over the
+    rows of every frame that shows a change inside the exposure of several bands, or None
+    when the frames show no such slope (a global shutter, or no blends at all)."""
+    if frames.thumbs is None:
+        return None
+    slopes, sloped = [], []
+    for change in _straddles(frames):
+        for b in _band_fractions(frames, readings, change).values():
+            k = _slope(b)
+            if k is not None:
+                slopes.append(k)
+                sloped.append(b)
+    if len(slopes) < MIN_SLOPE_FRAMES:
+        return None
+    x = np.asarray(slopes)
+    rho = float(np.median(x))
+    se = 1.4826 * float(np.median(np.abs(x - rho))) / np.sqrt(len(x))
+    if abs(rho) < max(RATIO_MIN, 4 * se):
+        return None
+    # the slopes of the blended bands alone lean towards 0 (bands near a pure end are
+    # left out when noise takes them past it): the rho that fits every band of those
+    # frames best, each frame at its own change time, is the estimate
+    grid = rho * np.linspace(0.8, 1.25, 46)
+    cost = [sum(_chi2(b, r).min() for b in sloped) for r in grid]
+    return float(grid[int(np.argmin(cost))]), len(x)
+
+
+def _band_model(b: Bands, rho: float, u: np.ndarray) -> np.ndarray:
+    """Fraction of the new marker each band shows (bands x u) for a change at u."""
+    sub = (np.arange(BAND_ROWS) + 0.5) / BAND_ROWS
+    v = b.v0[:, None] + (b.v1 - b.v0)[:, None] * sub[None, :]  # the band's rows
+    return np.clip(1 + rho * v[:, :, None] - u[None, None, :], 0, 1).mean(axis=1)
+
+
+def _u_grid(b: Bands, rho: float) -> np.ndarray:
+    """Change times u (exposures after the middle row's start) from before the first band's
+    window to after the last one's."""
+    ends = (float(np.min(rho * b.v0)) - 0.5, 1 + float(np.max(rho * b.v1)) + 0.5)
+    return np.arange(ends[0], ends[1] + U_STEP, U_STEP)
+
+
+def _chi2(b: Bands, rho: float) -> np.ndarray:
+    """chi^2 of the bands' fractions against a change at each u of `_u_grid`."""
+    model = _band_model(b, rho, _u_grid(b, rho))
+    return np.sum(((b.a[:, None] - model) / BAND_SD) ** 2, axis=0)
+
+
+def frame_interval(b: Bands, rho: float) -> tuple[float, float, float | None]:
+    """(u_lo, u_hi, u_best) of one frame: where its bands put the change, in exposures
+    after the middle row's start (u_lo -inf / u_hi inf: unbounded on that side; u_best
+    only when some band shows a blend)."""
+    u = _u_grid(b, rho)
+    chi2 = _chi2(b, rho)
+    best = int(np.argmin(chi2))
+    inside = np.flatnonzero(chi2 <= chi2[best] + BAND_DCHI2)
+    lo = -np.inf if inside[0] == 0 else float(u[inside[0]])
+    hi = np.inf if inside[-1] == len(u) - 1 else float(u[inside[-1]])
+    blend = bool(b.blended().any()) and np.isfinite(lo) and np.isfinite(hi)
+    return lo, hi, float(u[best]) if blend else None
+
+
+def _rolling_rows(
+    frames: FrameIds,
+    readings: FieldReadings,
+    change: tuple[int, int, int, int],
+    rho: float,
+) -> tuple[list, list, list, bool] | None:
+    """(lower rows, upper rows, points, blended) of one change as (frame, u) pairs, or None
+    when its frames bound it on one side only."""
+    lo, hi, pts = [], [], []
+    for j, b in _band_fractions(frames, readings, change).items():
+        if not len(b.a):
+            continue
+        u_lo, u_hi, u_best = frame_interval(b, rho)
+        if np.isfinite(u_lo):
+            lo.append((j, u_lo))
+        if np.isfinite(u_hi):
+            hi.append((j, u_hi))
+        if u_best is not None:
+            pts.append((j, u_best))
+    if not lo or not hi:
+        return None
+    return lo, hi, pts, bool(pts)
+
+
 OUTLIER_MS = 0.5  # a match the least-violation exposure violates by more is left out
 
 
@@ -227,19 +426,33 @@ def estimate_exposure(
     return float(x[2]) * 1e-3
 
 
+MIN_POINTS = 10  # blends of matched changes needed to fit the exposure
+NARROW_S = 0.003  # sync-camera brackets at most this wide take part in the fit
+PHASE_GAP_S = 5.0  # blends further apart than this belong to different sync phases
+
+
 def fit_exposure(
-    pi: Changes, ip: np.ndarray, gp: BlendChanges, ig: np.ndarray, max_s: float
+    pi: Changes,
+    ip: np.ndarray,
+    gp: BlendChanges,
+    ig: np.ndarray,
+    max_s: float,
+    prior: tuple[float, float] | None = None,
+    narrow_s: float = NARROW_S,
 ) -> float | None:
     """Exposure (s) by weighted least squares of every GoPro blend of a matched change whose
     sync-camera bracket is narrow (NARROW_S: itself a blend, or the timing field's) against
     that bracket's centre: o + u k + e w = pi centre - s, each weighted by the bracket's
     width (uniform: width^2 / 12) plus the blend's own error; matches off by more than 3 sd
-    (and OUTLIER_MS) are left out once. None: fewer than MIN_POINTS such blends, or a
-    solution outside [0, max_s]."""
+    (and OUTLIER_MS) are left out once; `narrow_s` sets how narrow. `prior` (mean, sd; s)
+    adds e = mean as one more
+    equation (a rolling shutter's readout prior: when the GoPro is locked to the display,
+    every blend has the same w and e cannot be told from the offset). None: fewer than
+    MIN_POINTS such blends, or a solution outside [0, max_s]."""
     pts = gp.points
     if pts is None or not len(pts.change):
         return None
-    narrow = (pi.hi[ip] - pi.lo[ip]) <= NARROW_S
+    narrow = (pi.hi[ip] - pi.lo[ip]) <= narrow_s
     where = {int(g): k for k, g in enumerate(ig) if narrow[k]}
     sel = np.array([int(c) in where for c in pts.change])
     k = np.array([where[int(c)] for c in pts.change[sel]], int)
@@ -254,19 +467,19 @@ def fit_exposure(
     phase[order] = np.concatenate([[0], np.cumsum(np.diff(s_ms[order]) > PHASE_GAP_S * 1e3)])
     a = np.column_stack([np.eye(phase.max() + 1)[phase], w])
     b = mid - s_ms
+    if prior is not None:
+        a = np.vstack([a, np.r_[np.zeros(a.shape[1] - 1), 1.0]])
+        b = np.r_[b, prior[0] * 1e3]
+        var = np.r_[var, (prior[1] * 1e3) ** 2]
     keep = np.ones(len(b), bool)
     for _ in range(2):
         sw = 1 / np.sqrt(var[keep])
         x, *_ = np.linalg.lstsq(a[keep] * sw[:, None], b[keep] * sw, rcond=None)
         res = np.abs(a @ x - b)
         keep = res <= np.maximum(3 * np.sqrt(var), OUTLIER_MS)
+        keep[-1] |= prior is not None  # the prior is not an outlier
     e = float(x[-1]) * 1e-3
     return e if 0 <= e <= max_s else None
-
-
-MIN_POINTS = 10  # blends of matched changes needed to fit the exposure
-NARROW_S = 0.003  # sync-camera brackets at most this wide take part in the fit
-PHASE_GAP_S = 5.0  # blends further apart than this belong to different sync phases
 
 
 def _solve(c, a_ub, b_ub, bounds) -> np.ndarray:

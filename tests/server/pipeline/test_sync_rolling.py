@@ -1,0 +1,83 @@
+"""A GoPro with a rolling shutter, locked to the display: the row bands beat the lock."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from server.pipeline.sync import READOUT_PRIOR_S, read_sync, run_sync
+from server.pipeline.sync_exposure import readout_ratio
+from server.pipeline.sync_field import read_field
+from shared.sync_markers import MarkerSchedule, SyncScreen
+from synth.gopro_session import ScreenView, SessionSpec, generate_session
+
+READOUT_S = 0.015  # the generator's GoPro (docs/benchmarks.md, "Alignment")
+EXPOSURE_S = 1 / 240
+
+# The display at the GoPro's own rate (59.94 Hz) and phase: every change is drawn 12 ms
+# after a GoPro frame's first row starts, after the first rows' exposures have ended and
+# inside the exposure of the marker's lower rows, in every frame of both phases.
+LOCKED = SessionSpec(
+    seed=41, duration_s=20.0, phase_s=6.0, drift_ppm=40.0, pi_exposure_us=10_000,
+    display_hz=60000 / 1001, display_jitter_s=0.0015, gopro_shutter_tagged=False,
+    pi_sync_fps=29.5, dense_only_in_phases=True, tactile=False,
+    gopro_readout_s=READOUT_S, gopro_delay_s=1.512,
+)  # fmt: skip
+
+
+def _error_ms(result, session) -> float:
+    t = np.arange(session.gopro_frames) / session.gopro_fps
+    return float(np.abs(np.asarray(result.session_ns(t)) - session.true_session_ns(t)).max() / 1e6)
+
+
+@pytest.fixture(scope="module")
+def locked(tmp_path_factory):
+    return generate_session(tmp_path_factory.mktemp("rolling"), LOCKED)
+
+
+def test_row_bands_beat_a_gopro_locked_to_the_display(locked):
+    """As a global shutter (the aligner before row bands) the lock leaves the GoPro's
+    blends at one phase and the exposure is misjudged; read band by band, each change is
+    placed within ~0.1 ms at the readout-to-exposure ratio the rows show. What is left is
+    the readout itself, which a locked GoPro cannot tell (every change at the same row):
+    the prior's 12.5 ms against the true 15 ms moves a change seen d rows from the middle
+    by 2.5 ms * d / height, d / height < 0.35 for the marker, so under 0.9 ms, plus the
+    brackets' ~0.1 ms."""
+    global_shutter = run_sync(locked.session_dir, rolling=False)
+    assert _error_ms(global_shutter, locked) > 2.0
+    result = run_sync(locked.session_dir)
+    assert _error_ms(result, locked) < 1.0
+    gopro = read_sync(locked.session_dir).gopro  # what sync.json says
+    assert gopro.readout_source.startswith("estimated")
+    rho = gopro.readout_s / gopro.exposure_s  # the ratio the rows show: measured
+    assert rho == pytest.approx(READOUT_S / EXPOSURE_S, rel=0.05)
+    # locked, the blends cannot tell the exposure from the offset: the readout prior does
+    assert gopro.readout_s == pytest.approx(READOUT_PRIOR_S, rel=0.05)
+    assert "readout prior" in gopro.exposure_source
+    assert not any("locked" in w for w in result.warnings)  # the bands do see blends
+
+
+def test_global_shutter_shows_no_readout(two_phase):
+    """A global-shutter GoPro (the generator's default, like every clip before) shows no
+    slope of its blends over the rows, and is aligned as before."""
+    gp = two_phase.gp
+    assert readout_ratio(gp, read_field(gp.thumbs, gp.corners)) is None
+
+
+def test_rolling_shutter_rows_see_their_own_window():
+    """Row r of a rolling-shutter frame is what a global shutter sees over that row's own
+    window: shifted by readout * r / height."""
+    screen = SyncScreen(((0, MarkerSchedule.generate(2.0, 3)),))
+    c = screen.changes_between(200_000_000, 2**62)[0][0]
+    size, e, r = (160, 120), 4_000_000, 15_000_000
+    t0 = c - r // 2 - e // 2  # the change during the middle row's exposure
+    rolling = ScreenView(screen, size, seed=1, noise=0.0).frame(t0, t0 + e, r)
+    for row in (0, 30, 60, 90, 119):
+        shift = round(r * row / size[1])
+        glob = ScreenView(screen, size, seed=1, noise=0.0).frame(t0 + shift, t0 + e + shift)
+        assert np.abs(rolling[row].astype(int) - glob[row]).max() <= 1, row
+    top = ScreenView(screen, size, seed=1, noise=0.0).frame(t0, t0 + e)
+    # rows above 0.5 - e / (2 r) of the height ended before the change: the old marker,
+    # as a global shutter at t0 saw it; rows below 0.5 + e / (2 r) started after it: new
+    assert np.abs(rolling[:40].astype(int) - top[:40]).max() <= 1
+    assert np.abs(rolling[80:].astype(int) - top[80:]).max() > 50
