@@ -367,7 +367,11 @@ def _rolling_rows(
     rho: float,
 ) -> tuple[list, list, list, bool] | None:
     """(lower rows, upper rows, points, blended) of one change as (frame, u) pairs, or None
-    when its frames bound it on one side only."""
+    when its frames bound it on one side only, or when a pure frame either side is missing
+    (a frame measured against itself reads as pure whatever its rows show)."""
+    p, q, ref_o, ref_n = change
+    if ref_o == p or ref_n == q:
+        return None
     lo, hi, pts = [], [], []
     for j, b in _band_fractions(frames, readings, change).items():
         if not len(b.a):
