@@ -7,7 +7,9 @@ See `sync_fit` for how the marker changes constrain the mapping, `sync_exposure`
 the brackets measured from blended frames (and the GoPro's exposure when unknown) and
 `sync_field` for the ramp beside the marker that linearises those blends. The sync
 camera's times are first moved to the start of its middle row's exposure from what the
-manifest says they mark (docs/contract.md, "Frame timestamps").
+manifest says they mark (docs/contract.md, "Frame timestamps"); the GoPro's video time is
+mapped to the start of its middle row's exposure (a rolling shutter's readout, measured
+from the blends, is in `CameraSummary.readout_s`).
 """
 
 from __future__ import annotations

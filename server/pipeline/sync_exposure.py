@@ -16,6 +16,10 @@ for a change they contradict: a refresh the browser skipped).
 When the GoPro's exposure is not known, the exposure that lets the most brackets agree
 with the sync camera's (the max-margin linear program over offset, drift and e) is the
 estimate. Without blends, e and the offset cannot be told apart.
+
+A rolling shutter (a GoPro's) exposes each row later than the one above: a frame whose
+blend fraction climbs over the rows is read band by band (`readout_ratio`, `_rolling_rows`,
+the section "a rolling shutter" below), each band a sample with its own window.
 """
 
 from __future__ import annotations
