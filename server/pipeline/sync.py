@@ -528,7 +528,7 @@ def _robust_matches(pi: Changes, gp: Changes) -> tuple[Matches, int]:
             f"no usable sync phase: only {len(cand)} marker changes appear in both cameras "
             f"(need {MIN_MATCHES}); did both film the /sync screen at the same time?"
         )
-    inl = sync_fit.ransac(cand)
+    inl = sync_fit.refine(cand, sync_fit.ransac(cand), _spans_drift(cand))
     resid = cand.a_mid - cand.b_mid  # any consistent choice: only ties between duplicates
     keep = np.zeros(len(cand), bool)
     idx = np.flatnonzero(inl)

@@ -138,6 +138,32 @@ def ransac(m: Matches, seed: int = 0, n_pairs: int = 4000) -> np.ndarray:
     return best if best is not None else np.zeros(len(m), bool)
 
 
+def refine(m: Matches, inliers: np.ndarray, estimate_scale: bool) -> np.ndarray:
+    """`inliers` grown by one round of refitting. The hypotheses `ransac` tries come from
+    bracket middles, which miss the truth by up to the brackets' half-widths: with wide
+    brackets in one camera (a 30 fps sync camera locked to the display: 24 ms) and narrow
+    ones in the other (a rolling shutter's row bands) no hypothesis may agree with every
+    match that the true mapping agrees with. The matches within twice their half-widths of
+    the inliers' centre mapping are fitted by least L1 violation; those it leaves unviolated
+    (within RANSAC_TOL_S) are the inliers. Returns the larger of the two sets (`inliers`
+    when refitting adds none)."""
+    if inliers.sum() < 2:
+        return inliers
+    bound = MAX_DRIFT * 1e6 if estimate_scale else 0.0
+    sub = m.take(inliers)
+    b_centre = float(np.mean(sub.b_mid))
+    o, u, _ = _centre(_Lp(sub, b_centre, 0.0), bound)
+    b_ms = m.b_mid * 1e3
+    resid_s = (m.a_mid * 1e3 - (o + b_ms + u * 1e-6 * (b_ms - b_centre * 1e3))) * 1e-3
+    gate = np.abs(resid_s) <= 2 * m.half + RANSAC_TOL_S
+    if gate.sum() <= inliers.sum():
+        return inliers
+    viol = _violations(_Lp(m.take(gate), b_centre, RANSAC_TOL_S * 1e3), bound)
+    grown = np.zeros(len(m), bool)
+    grown[np.flatnonzero(gate)[viol <= 1e-6]] = True
+    return grown if grown.sum() > inliers.sum() else inliers
+
+
 def one_to_one(ip: np.ndarray, ig: np.ndarray, resid: np.ndarray) -> np.ndarray:
     """Mask keeping, for each change used twice, the match with the smallest |residual|."""
     order = np.argsort(np.abs(resid), kind="stable")
