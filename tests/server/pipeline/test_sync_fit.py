@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from server.pipeline.sync_detect import NO_ID
-from server.pipeline.sync_fit import Matches, extract_changes, fit_intervals, ransac
+from server.pipeline.sync_fit import Matches, extract_changes, fit_intervals, ransac, refine
 
 OFFSET_S, SCALE = 2.0, 1 + 60e-6
 PI_PERIOD, GP_PERIOD = 1 / 30, 1001 / 60000
@@ -69,3 +69,18 @@ def test_single_phase_fit_keeps_scale_one():
     assert fit.mapping.scale == 1.0
     # at the phase itself the offset is right to well under a millisecond
     assert abs(fit.mapping(5.0) - (OFFSET_S + SCALE * 5.0)) < 1e-3
+
+
+def test_refine_keeps_every_match_the_true_mapping_allows():
+    """24 ms brackets in one camera (30 fps locked to the display) against 0.6 ms ones in
+    the other (row bands), the truth near the wide brackets' ends in the far phase: every
+    hypothesis from bracket middles misses some true matches; one least-L1 refit keeps all."""
+    rng = np.random.default_rng(0)
+    b = np.concatenate([np.sort(rng.uniform(1, 7, 40)), np.sort(rng.uniform(894, 900, 40))])
+    a = OFFSET_S + SCALE * b
+    where = np.r_[np.full(40, 0.5), np.linspace(0.999, 0.75, 20), np.linspace(0.25, 0.001, 20)]
+    m = Matches(a - where * 0.024, a + (1 - where) * 0.024, b - 3e-4, b + 3e-4)
+    first = ransac(m)
+    assert first.sum() < len(m)  # the failure refine is for
+    assert refine(m, first, estimate_scale=True).all()
+    assert refine(m, np.ones(len(m), bool), estimate_scale=True).all()  # nothing to add
