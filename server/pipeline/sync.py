@@ -295,7 +295,7 @@ def align(
             pi, blends, gp_exposure, None if ratio is None else ratio[0]
         )
         gp_field = blends.field_changes
-        gp_readout = _readout(ratio, gp_exposure[0])
+        gp_readout = _readout(ratio, gp_exposure[0]) if rolling else (0.0, "not looked for")
     matches, n_seen = _robust_matches(pi, gp)
     estimate_scale = _spans_drift(matches)
     try:
