@@ -450,7 +450,7 @@ def gopro_lock_warnings(
         f"only {blended} of the GoPro's {n_changes} marker changes fell inside an exposure: "
         "its frames are locked to the display's refresh, which can bias the alignment by up "
         "to a quarter of its frame period; show /sync on a display whose refresh is not the "
-        "GoPro's frame rate (or change the GoPro's rate)"
+        "GoPro's frame rate, e.g. a 50 or 75 Hz mode (or change the GoPro's rate)"
     ]
 
 
