@@ -82,7 +82,32 @@
     document.body.dataset.markerId = String(id);
   }
 
+  // A GoPro at 59.94 fps locks to a ~60 Hz screen (every change at one phase of its frames)
+  // and aligns worse; at 50, 75, 120 or 144 Hz it does not (docs/benchmarks.md, Alignment).
+  const REFRESH_SAMPLES = 120;
+  const refreshGaps = [];
+  let lastFrameAt = null;
+
+  function refreshAdvice(hz) {
+    if (hz < 59.5 || hz > 60.5) return "";
+    return `This screen refreshes at ${hz.toFixed(2)} Hz, a GoPro's 60 fps rate: the ` +
+      "alignment is several times tighter on a 50, 75, 120 or 144 Hz mode, if the screen has one.";
+  }
+  window.syncRefreshAdvice = refreshAdvice;
+
+  function measureRefresh(now) {
+    if (lastFrameAt !== null) refreshGaps.push(now - lastFrameAt);
+    lastFrameAt = now;
+    if (refreshGaps.length !== REFRESH_SAMPLES) return;
+    const sorted = refreshGaps.slice().sort((a, b) => a - b);
+    const hz = Number((1000 / sorted[REFRESH_SAMPLES / 2]).toFixed(3));
+    document.body.dataset.refreshHz = String(hz);
+    const advice = refreshAdvice(hz);
+    if (advice) document.getElementById("refresh-advice").textContent = advice;
+  }
+
   function frame(now) {
+    measureRefresh(now);
     if (now >= nextChangeAt) {
       current = pick(now);
       draw(current, true);  // the field is white in this refresh only

@@ -105,6 +105,23 @@ def test_chromium_shows_changing_markers_opencv_reads(browser, server_url):
 
 
 @pytest.mark.browser
+def test_chromium_advises_another_refresh_rate_on_a_60_hz_screen(browser, server_url):
+    page = browser.new_page(viewport={"width": 480, "height": 360})
+    page.goto(server_url + "/sync")
+    page.wait_for_function("document.body.dataset.refreshHz !== undefined", timeout=60_000)
+    advice = {hz: page.evaluate(f"window.syncRefreshAdvice({hz})") for hz in (59.94, 60, 75, 50)}
+    assert "59.94 Hz" in advice[59.94] and "75" in advice[59.94]
+    assert "60.00 Hz" in advice[60]
+    assert advice[75] == advice[50] == ""
+    # the page shows the advice for the rate it measured from its own frames
+    hz = float(page.evaluate("document.body.dataset.refreshHz"))
+    assert 10 < hz < 500, hz
+    shown = page.inner_text("#refresh-advice").strip()
+    assert shown == page.evaluate(f"window.syncRefreshAdvice({hz})").strip(), (hz, shown)
+    page.close()
+
+
+@pytest.mark.browser
 def test_chromium_timing_field_is_white_in_the_change_refresh_only(browser, server_url):
     page = browser.new_page(viewport={"width": 640, "height": 360})
     page.goto(server_url + "/sync")
