@@ -204,16 +204,19 @@ def hard_table(
     readout_s: float,
     modes: tuple[Mode, ...],
     display_hz: float | None = None,
+    gopro_fps: float | None = None,
 ) -> None:
     """The card's conditions: the sync camera at 30 fps or detuned in sync phases, the GoPro
     with a `readout_s` rolling shutter (0: global), each session aligned in every `modes`;
-    `display_hz` replaces the per-seed ~60 Hz display."""
+    `display_hz` replaces the per-seed ~60 Hz display, `gopro_fps` the GoPro's 59.94 fps."""
     rates = (None, DITHER_FPS) if dither_fps is None else (dither_fps,)
-    display = {} if display_hz is None else {"display_hz": display_hz}
+    others = {"display_hz": display_hz, "gopro_fps": gopro_fps}
+    others = {k: v for k, v in others.items() if v is not None}
     for fps in rates:
         what = "30 fps throughout" if fps is None else f"{fps:g} fps in sync phases"
         what += f", GoPro readout {readout_s * 1e3:g} ms"
         what += "" if display_hz is None else f", display {display_hz:g} Hz"
+        what += "" if gopro_fps is None else f", GoPro {gopro_fps:g} fps"
         print(f"accuracy, card's conditions (30 fps / ~60 Hz, 6 s phases), sync camera {what}:")
         errors = accuracy(
             6.0,
@@ -224,7 +227,7 @@ def hard_table(
             modes=modes,
             pi_sync_fps=fps,
             gopro_readout_s=readout_s,
-            **display,
+            **others,
         )
         for mode in modes:
             summarize(f"card's conditions, {what}, {MODE_NAMES[mode]}", errors[mode])
@@ -335,6 +338,9 @@ def main(argv: list[str] | None = None) -> None:
         default=None,
         help="the card's-conditions display's refresh (default: 59.94-60.02 Hz drawn per seed)",
     )
+    ap.add_argument(
+        "--gopro-fps", type=float, default=None, help="the card's-conditions GoPro's rate (59.94)"
+    )
     ap.add_argument("--field", action="store_true", help="also align with the timing field's rows")
     ap.add_argument(
         "--memory", action="store_true", help="also: the sync stage's peak memory, two lengths"
@@ -349,7 +355,7 @@ def main(argv: list[str] | None = None) -> None:
     if not args.skip_accuracy and args.hard_seeds:
         modes = ((False, False), (False, True)) + (((True, True),) if args.field else ())
         hard_table(args.hard_seeds, args.dither_fps, args.readout_ms * 1e-3, modes,
-                   args.display_hz)  # fmt: skip
+                   args.display_hz, args.gopro_fps)  # fmt: skip
     if not args.skip_accuracy and not args.skip_easy:
         phase = 10.0 if args.quick else 15.0
         print(f"accuracy, start + end sync phases of {phase:.0f} s:")
