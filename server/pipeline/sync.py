@@ -278,22 +278,18 @@ def align(
         pi, pi_field = blends.at(pi_exposure[0]), blends.field_changes
     gp = sync_fit.extract_changes(gp_frames.times, gp_frames.ids, gp_exposure[:2])
     _require_phase(pi_frames, gp_frames, pi, gp)
-    gp_readout, ratio = None, None
+    gp_readout, rho = None, None
     if gp_frames.thumbs is not None:
         if gp_exposure[0] != gp_exposure[1] and len(gp_frames.times) > 2:
             period = float(np.median(np.diff(gp_frames.times)))  # the clip may have gaps
             gp_exposure = (0.0, min(gp_exposure[1], period), gp_exposure[2])
         readings = _readings(gp_frames, use_field)
         ratio = sync_exposure.readout_ratio(gp_frames, readings) if rolling else None
+        rho = None if ratio is None else ratio[0]
         blends = sync_exposure.blend_changes(
-            gp_frames,
-            readings,
-            exposure_max_s=gp_exposure[1],
-            readout_ratio=None if ratio is None else ratio[0],
+            gp_frames, readings, exposure_max_s=gp_exposure[1], readout_ratio=rho
         )
-        gp, gp_exposure = _blend_brackets(
-            pi, blends, gp_exposure, None if ratio is None else ratio[0]
-        )
+        gp, gp_exposure = _blend_brackets(pi, blends, gp_exposure, rho)
         gp_field = blends.field_changes
         gp_readout = _readout(ratio, gp_exposure[0]) if rolling else (0.0, "not looked for")
     matches, n_seen = _robust_matches(pi, gp)
@@ -315,7 +311,7 @@ def align(
     phases = phase_offsets(matches.take(fit.inliers), fit.mapping)
     warnings = (
         refresh_lock_warnings(pi_frames)
-        + gopro_lock_warnings(gp_frames, len(gp), None if ratio is None else ratio[0])
+        + gopro_lock_warnings(gp_frames, len(gp), rho)
         + phase_disagreement(phases)
     )
     return _result(

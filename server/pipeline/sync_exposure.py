@@ -166,7 +166,7 @@ def blend_changes(
             i = len(olds)
             for rows, new in zip((lo_rows, hi_rows, points), got[:3], strict=True):
                 rows += [(i, t[j], w, False) for j, w in new]
-            blended += got[3]
+            blended += bool(got[2])
             olds.append(ids[p])
             news.append(ids[q])
             continue
@@ -369,8 +369,9 @@ def _rolling_rows(
     readings: FieldReadings,
     change: tuple[int, int, int, int],
     rho: float,
-) -> tuple[list, list, list, bool] | None:
-    """(lower rows, upper rows, points, blended) of one change as (frame, u) pairs, or None
+) -> tuple[list, list, list] | None:
+    """(lower rows, upper rows, points) of one change as (frame, u) pairs (points: the frames
+    whose bands show a blend), or None
     when its frames bound it on one side only, or when a pure frame either side is missing
     (a frame measured against itself reads as pure whatever its rows show)."""
     p, q, ref_o, ref_n = change
@@ -389,7 +390,7 @@ def _rolling_rows(
             pts.append((j, u_best))
     if not lo or not hi:
         return None
-    return lo, hi, pts, bool(pts)
+    return lo, hi, pts
 
 
 OUTLIER_MS = 0.5  # a match the least-violation exposure violates by more is left out
@@ -453,10 +454,9 @@ def fit_exposure(
     that bracket's centre: o + u k + e w = pi centre - s, each weighted by the bracket's
     width (uniform: width^2 / 12) plus the blend's own error; matches off by more than 3 sd
     (and OUTLIER_MS) are left out once; `narrow_s` sets how narrow. `prior` (mean, sd; s)
-    adds e = mean as one more
-    equation (a rolling shutter's readout prior: when the GoPro is locked to the display,
-    every blend has the same w and e cannot be told from the offset). None: fewer than
-    MIN_POINTS such blends, or a solution outside [0, max_s]."""
+    adds e = mean as one more equation (a rolling shutter's readout prior: when the GoPro
+    is locked to the display, every blend has the same w and e cannot be told from the
+    offset). None: fewer than MIN_POINTS such blends, or a solution outside [0, max_s]."""
     pts = gp.points
     if pts is None or not len(pts.change):
         return None

@@ -19,7 +19,7 @@ from server.pipeline.stage import Stage
 
 STAGE = Stage(
     name="slam",
-    version=3,  # 2: reruns on a tag disagreement; 3: relocalised stretches checked by a rerun
+    version=3,  # 2: reruns on a tag disagreement; 3: relocalised stretches judged on their own
     run=run_slam,
     inputs=slam_inputs,
     # the folder (so a skip or refusal removes the atlas too) and the files that must exist

@@ -66,10 +66,10 @@ class SlamConfig(BaseModel):
     confirm_relocalized_m: float | None = Field(
         0.03,
         ge=0,
-        description="a stretch tracked after a loss without a table-tag sighting (a "
-        "relocalisation nothing else checks) makes a second ORB-SLAM3 run; where the two "
-        "runs' positions there differ by more than this RMS (m) its frames are marked lost; "
-        "None: never (one run less)",
+        description="a stretch tracked after a loss is judged on its own: by the median "
+        "distance (m) of its table-tag sightings to the tag fit, or, with fewer than 3, "
+        "against a second ORB-SLAM3 run (RMS, m); over this its frames are marked lost and a "
+        "run off the tag is run again; None: never",
     )
     mono_below_tracked: float | None = Field(
         0.8,

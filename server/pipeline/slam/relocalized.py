@@ -29,6 +29,9 @@ class Stretch:
     first: int
     last: int
 
+    def __len__(self) -> int:
+        return self.last - self.first + 1
+
 
 @dataclass(frozen=True)
 class StretchCheck:

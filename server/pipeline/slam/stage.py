@@ -297,9 +297,7 @@ class _Run:
 
     @property
     def frames_off_tag(self) -> int:
-        """Frames of the stretches whose tag sightings disagree with the tag fit."""
-        return sum(c.stretch.last - c.stretch.first + 1 for c in self.by_tag
-                   if c.verdict == "disagrees")  # fmt: skip
+        return self.attempt.frames_off_tag
 
     @property
     def tag_rms_m(self) -> float | None:
@@ -370,7 +368,7 @@ def _check_relocalized(best: _Run, others: list[_Run], job: ChildJob, cfg: SlamC
             + (f" ({_cm(c.distance_m)})" if c.distance_m is not None else "")
             for c in checks
         )
-        lost = f"; {sum(s.last - s.first + 1 for s in bad)} frames marked lost" if bad else ""
+        lost = f"; {sum(map(len, bad))} frames marked lost" if bad else ""
         best.notes.append(f"tracked again after a loss: frames {told}{lost}")
 
 
@@ -392,14 +390,13 @@ def _one_run(ctx, job: ChildJob, work: Path, times, cfg: SlamConfig, k: int) -> 
         tracked=int(traj.tracked.sum()),
         maps=maps,
         tag_rms_m=tag[1],
+        frames_off_tag=sum(len(c.stretch) for c in by_tag if c.verdict == "disagrees"),
         seconds=time.monotonic() - t0,
         note="; ".join(notes) or None,
     )
     fed_tracked = int(traj.tracked[np.asarray(job.frames)].sum())
-    run = _Run(work, job.inertial, traj, result, scale_source, world, tag, notes, attempt,
-               fed_tracked, by_tag, unsighted)  # fmt: skip
-    attempt.frames_off_tag = run.frames_off_tag
-    return run
+    return _Run(work, job.inertial, traj, result, scale_source, world, tag, notes, attempt,
+                fed_tracked, by_tag, unsighted)  # fmt: skip
 
 
 def _falls_short(run: _Run, fed: int, cfg: SlamConfig) -> bool:
