@@ -22,6 +22,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import NamedTuple
 
 import av
 import numpy as np
@@ -45,10 +46,24 @@ DITHER_FPS = 29.5  # the recorder's sync-camera rate during sync phases (a detun
 # GoPro 60 fps modes are 14.8 ms (HERO3+ Black 1080p60, Deshaker's rolling-shutter table)
 # and 16.9 ms (HERO4 Black 2.7K 59.94, a Gyroflow lens profile estimated from footage)
 HARD_READOUT_S = 0.015
-Mode = tuple[bool, bool]  # (use the timing field's rows, read a rolling shutter's row bands)
-DEFAULT: Mode = (False, True)  # the stage's own way
-MODE_NAMES = {(False, False): "global-shutter model", (False, True): "row bands",
-              (True, True): "row bands + timing field"}  # fmt: skip
+
+
+class Mode(NamedTuple):
+    """A way of aligning: `run_sync`'s switches."""
+
+    use_field: bool  # the timing field's whole-field rows
+    rolling: bool  # a rolling shutter read band by band
+    field_bands: bool = True  # the timing field's rows among those bands
+
+    @property
+    def name(self) -> str:
+        if not self.rolling:
+            return "global-shutter model"
+        name = "row bands" if self.field_bands else "row bands, marker only"
+        return name + (" + timing field" if self.use_field else "")
+
+
+DEFAULT = Mode(False, True)  # the stage's own way
 
 
 def hard_fields(seed: int, **overrides) -> dict:
@@ -74,9 +89,9 @@ def session_errors_ms(
     """Per way of aligning (`Mode`): the session's error."""
     session = generate_session(root, spec)
     out: list[tuple[float, dict] | SyncError] = []
-    for use_field, rolling in modes:
+    for mode in modes:
         try:
-            result = run_sync(session.session_dir, use_field=use_field, rolling=rolling)
+            result = run_sync(session.session_dir, *mode)
         except SyncError as exc:
             out.append(exc)
             continue
@@ -109,16 +124,17 @@ def accuracy(
     durations: tuple[int, ...] = DURATIONS_S,
     hard: bool = False,
     modes: tuple[Mode, ...] = (DEFAULT,),
+    first_seed: int = 100,
     **spec_fields,
 ) -> dict[Mode, list[float]]:
-    """Errors per seed for each of `modes` (the aligner's ways, `Mode`)."""
+    """Errors per seed (`first_seed` on) for each of `modes` (the aligner's ways, `Mode`)."""
     rng = np.random.default_rng(2026)
     errors: dict[Mode, list[float]] = {m: [] for m in modes}
     with tempfile.TemporaryDirectory() as tmp:
         for k in range(seeds):
-            fields = hard_fields(100 + k, **spec_fields) if hard else spec_fields
+            fields = hard_fields(first_seed + k, **spec_fields) if hard else spec_fields
             spec = SessionSpec(
-                seed=100 + k,
+                seed=first_seed + k,
                 duration_s=float(durations[k % len(durations)]),
                 phase_s=phase_s,
                 end_phase=end_phase,
@@ -131,7 +147,7 @@ def accuracy(
             )
             got = session_errors_ms(Path(tmp) / str(k), spec, modes)
             for mode, res in zip(modes, got, strict=True):
-                how = MODE_NAMES[mode]
+                how = mode.name
                 if isinstance(res, SyncError):
                     print(f"  {label}seed {spec.seed} ({how}): refused: {res}")
                     errors[mode].append(float("inf"))
@@ -205,6 +221,7 @@ def hard_table(
     modes: tuple[Mode, ...],
     display_hz: float | None = None,
     gopro_fps: float | None = None,
+    first_seed: int = 100,
 ) -> None:
     """The card's conditions: the sync camera at 30 fps or detuned in sync phases, the GoPro
     with a `readout_s` rolling shutter (0: global), each session aligned in every `modes`;
@@ -225,12 +242,13 @@ def hard_table(
             hard=True,
             label="card ",
             modes=modes,
+            first_seed=first_seed,
             pi_sync_fps=fps,
             gopro_readout_s=readout_s,
             **others,
         )
         for mode in modes:
-            summarize(f"card's conditions, {what}, {MODE_NAMES[mode]}", errors[mode])
+            summarize(f"card's conditions, {what}, {mode.name}", errors[mode])
 
 
 MEMORY_PHASES_S = (15.0, 60.0)  # s of markers per phase; two phases, nothing between
@@ -341,6 +359,12 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument(
         "--gopro-fps", type=float, default=None, help="the card's-conditions GoPro's rate (59.94)"
     )
+    ap.add_argument(
+        "--first-seed",
+        type=int,
+        default=100,
+        help="the card's-conditions table's first seed (100: the table in docs/benchmarks.md)",
+    )
     ap.add_argument("--field", action="store_true", help="also align with the timing field's rows")
     ap.add_argument(
         "--memory", action="store_true", help="also: the sync stage's peak memory, two lengths"
@@ -353,9 +377,10 @@ def main(argv: list[str] | None = None) -> None:
     args = ap.parse_args(argv if argv is not None else [])
     t0 = time.perf_counter()
     if not args.skip_accuracy and args.hard_seeds:
-        modes = ((False, False), (False, True)) + (((True, True),) if args.field else ())
+        modes = (Mode(False, False), DEFAULT, Mode(False, True, field_bands=False))
+        modes += (Mode(True, True),) if args.field else ()
         hard_table(args.hard_seeds, args.dither_fps, args.readout_ms * 1e-3, modes,
-                   args.display_hz, args.gopro_fps)  # fmt: skip
+                   args.display_hz, args.gopro_fps, args.first_seed)  # fmt: skip
     if not args.skip_accuracy and not args.skip_easy:
         phase = 10.0 if args.quick else 15.0
         print(f"accuracy, start + end sync phases of {phase:.0f} s:")

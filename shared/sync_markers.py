@@ -95,7 +95,7 @@ def render_marker(marker_id: int, size_px: int, dictionary: str = SYNC_DICTIONAR
 
 # The screen's layout in marker modules: the marker's black square spans [0, 6] x [0, 6],
 # its white quiet zone [-1, 7]; the screen is SCREEN_MODULES wide and high, from SCREEN_ORIGIN.
-FIELD_BOX = (-3.0, 0.0, -1.5, 6.0)  # x0, y0, x1, y1: the timing field
+FIELD_BOX = (-3.0, -0.75, -1.5, 6.75)  # x0, y0, x1, y1: the timing field (all but the edges)
 RAMP_X = (7.5, 9.0)  # the ramp's column; its cells split [0, 6] evenly, top to bottom
 RAMP_LEVELS = (0.0, 0.25, 0.5, 0.75, 1.0)  # fraction of white (linear light) of each cell
 SCREEN_ORIGIN = (-3.5, -1.0)

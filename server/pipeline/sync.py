@@ -215,8 +215,11 @@ def _summary(
     )
 
 
-def run_sync(session_dir: Path, use_field: bool = False, rolling: bool = True) -> SyncResult:
-    """Detect, match and fit; write `derived/sync.json`. Raises SyncError to refuse."""
+def run_sync(
+    session_dir: Path, use_field: bool = False, rolling: bool = True, field_bands: bool = True
+) -> SyncResult:
+    """Detect, match and fit; write `derived/sync.json`. Raises SyncError to refuse
+    (`use_field`, `rolling`, `field_bands`: as `align`'s)."""
     raw = Path(session_dir) / "raw"
     manifest = read_manifest(raw)
     pi_exposure = sync_exposure_s(manifest)
@@ -236,7 +239,9 @@ def run_sync(session_dir: Path, use_field: bool = False, rolling: bool = True) -
     pi_frames = replace(pi_frames, times=pi_frames.times + shift_ns)
     gp_frames = detect_gopro(chapters, spill_dir=work)
     end_s = chapters[-1].start_s + chapters[-1].duration_s
-    result = align(pi_frames, gp_frames, pi_exposure, gp_exposure, end_s, use_field, rolling)
+    result = align(
+        pi_frames, gp_frames, pi_exposure, gp_exposure, end_s, use_field, rolling, field_bands
+    )
     result.gopro_files = [p.name for p in paths]
     save_model(work / SYNC_JSON, result)
     return result
@@ -255,6 +260,7 @@ def align(
     video_end_s: float | None = None,
     use_field: bool = False,
     rolling: bool = True,
+    field_bands: bool = True,
 ) -> SyncResult:
     """The mapping from per-frame ids of both cameras (pure; raises SyncError).
 
@@ -262,7 +268,8 @@ def align(
     uncertainty at the far end. The frames' ramp (beside the marker) linearises their
     blends; `use_field` also takes the timing field's rows (measured, not kept: see
     docs/benchmarks.md, "Alignment"). With `rolling`, a GoPro whose blends change with the
-    row (a rolling shutter) is read band by band at the readout they show; without, as a
+    row (a rolling shutter) is read band by band at the readout they show, the timing
+    field's rows among the bands unless `field_bands` is False; without `rolling`, as a
     global shutter (the aligner before it, kept measurable).
     """
     pi_frames = distrust_bad_timestamps(pi_frames)
@@ -278,16 +285,17 @@ def align(
         pi, pi_field = blends.at(pi_exposure[0]), blends.field_changes
     gp = sync_fit.extract_changes(gp_frames.times, gp_frames.ids, gp_exposure[:2])
     _require_phase(pi_frames, gp_frames, pi, gp)
-    gp_readout, rho = None, None
+    gp_readout, rho, gp_readings = None, None, sync_field.NO_FIELD
     if gp_frames.thumbs is not None:
         if gp_exposure[0] != gp_exposure[1] and len(gp_frames.times) > 2:
             period = float(np.median(np.diff(gp_frames.times)))  # the clip may have gaps
             gp_exposure = (0.0, min(gp_exposure[1], period), gp_exposure[2])
-        readings = _readings(gp_frames, use_field)
-        ratio = sync_exposure.readout_ratio(gp_frames, readings) if rolling else None
+        gp_readings = _readings(gp_frames, use_field)
+        gp_readings = gp_readings if field_bands else gp_readings.without_bands()
+        ratio = sync_exposure.readout_ratio(gp_frames, gp_readings) if rolling else None
         rho = None if ratio is None else ratio[0]
         blends = sync_exposure.blend_changes(
-            gp_frames, readings, exposure_max_s=gp_exposure[1], readout_ratio=rho
+            gp_frames, gp_readings, exposure_max_s=gp_exposure[1], readout_ratio=rho
         )
         gp, gp_exposure = _blend_brackets(pi, blends, gp_exposure, rho)
         gp_field = blends.field_changes
@@ -311,7 +319,7 @@ def align(
     phases = phase_offsets(matches.take(fit.inliers), fit.mapping)
     warnings = (
         refresh_lock_warnings(pi_frames)
-        + gopro_lock_warnings(gp_frames, len(gp), rho)
+        + gopro_lock_warnings(gp_frames, len(gp), rho, gp_readings)
         + phase_disagreement(phases)
     )
     return _result(
@@ -431,15 +439,19 @@ def phase_disagreement(phases: list[PhaseOffset]) -> list[str]:
 
 
 def gopro_lock_warnings(
-    gp_frames: FrameIds, n_changes: int, readout_ratio: float | None = None
+    gp_frames: FrameIds,
+    n_changes: int,
+    readout_ratio: float | None = None,
+    readings: sync_field.FieldReadings = sync_field.NO_FIELD,
 ) -> list[str]:
     """A warning when hardly any GoPro frame shows a blend: its frames are locked to the
     display's refresh (e.g. 59.94 fps against 59.94 Hz), so every change falls at the same
     phase of its frames and its brackets do not narrow. With a rolling shutter
-    (`readout_ratio`, see `sync_exposure.readout_ratio`) a blend in any band of rows counts."""
+    (`readout_ratio`, see `sync_exposure.readout_ratio`) a blend in any band of rows counts,
+    the timing field's (`readings`) included."""
     if gp_frames.thumbs is None or n_changes == 0:
         return []
-    blended = sync_exposure.blend_changes(gp_frames, readout_ratio=readout_ratio).blended
+    blended = sync_exposure.blend_changes(gp_frames, readings, readout_ratio=readout_ratio).blended
     if blended >= max(MIN_BLENDS, GOPRO_LOCK_FRACTION * n_changes):
         return []
     return [
@@ -624,7 +636,7 @@ def _run(ctx: StageContext) -> str:
 
 STAGE = Stage(
     name="sync",
-    version=5,  # 5: a rolling shutter's row bands, readout in sync.json; 4: ramp, timestamps
+    version=6,  # 6: the timing field among the row bands; 5: row bands, readout; 4: ramp
     run=_run,
     inputs=session_inputs,
     outputs=(SYNC_JSON,),

@@ -24,7 +24,7 @@ the section "a rolling shutter" below), each band a sample with its own window.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -224,7 +224,10 @@ def blend_changes(
 # climbs with the row at the slope rho wherever the change fell inside that row's window.
 # Measured per band of rows, that slope gives rho from the GoPro's own frames; with rho,
 # each frame's bands say where c fell in units of e (an interval of u), which is a row
-# `c >= s + e u_lo` or `c <= s + e u_hi` exactly as a whole-marker blend gives.
+# `c >= s + e u_lo` or `c <= s + e u_hi` exactly as a whole-marker blend gives. The timing
+# field, black until the change and white for one refresh after it, is read band by band
+# beside the marker: it spans the screen's height, so its bands see a change at rows
+# the marker's changing modules (4 of the screen's 8 modules) do not reach.
 
 BAND_ROWS = 3  # thumbnail rows per band (1/40 of a 4:3 thumbnail's height)
 BAND_MIN_PX = 12  # changed pixels a band needs to be read
@@ -235,6 +238,7 @@ MIN_SLOPE_BANDS = 3  # blended bands a frame needs to measure the slope
 MIN_SLOPE_FRAMES = 5  # frames with a slope needed to estimate rho
 RATIO_MIN = 0.25  # |rho| below this (or within 4 standard errors of 0): a global shutter
 U_STEP = 0.004  # grid of u (in exposures) the bands' chi^2 is evaluated on
+BAND_POINT_SD = 0.02  # error of a change placed by its bands, in exposures (measured: 0.005)
 
 
 @dataclass(frozen=True)
@@ -253,14 +257,21 @@ class Bands:
     def blended(self) -> np.ndarray:
         return (self.a >= PURE) & (self.a <= 1 - PURE)
 
+    def plus(self, other: Bands) -> Bands:
+        return Bands(np.r_[self.v0, other.v0], np.r_[self.v1, other.v1], np.r_[self.a, other.a])
+
 
 def _band_fractions(
-    frames: FrameIds, readings: FieldReadings, change: tuple[int, int, int, int]
+    frames: FrameIds,
+    readings: FieldReadings,
+    change: tuple[int, int, int, int],
+    readout_sign: int = 1,
 ) -> dict[int, Bands]:
-    """Bands of every frame p..q of one change (the field's pixels left out), every frame
-    read through the old pure frame's ramp: the ramp does not change within a change, and a
-    frame whose rows show two markers can be detected with wrong corners, so its own ramp
-    reading is not to be trusted."""
+    """Bands of every frame p..q of one change: the marker's (the field's pixels left out)
+    and the timing field's (`_field_bands`; `readout_sign` -1: the rows are read bottom
+    up), every frame read through the old pure frame's ramp: the ramp does not change
+    within a change, and a frame whose rows show two markers can be detected with wrong
+    corners, so its own ramp reading is not to be trusted."""
     p, q, ref_o, ref_n = change
     th = frames.thumbs
     assert th is not None
@@ -281,15 +292,70 @@ def _band_fractions(
     count = np.bincount(band, minlength=n_bands)
     dd = np.bincount(band, d[changed] ** 2, minlength=n_bands)
     ok = (count >= BAND_MIN_PX) & (dd > 0)
-    k = np.flatnonzero(ok)
-    v0 = k * BAND_ROWS / shape[0] - 0.5
-    v1 = np.minimum((k + 1) * BAND_ROWS, shape[0]) / shape[0] - 0.5
+    v0, v1 = _band_rows(np.flatnonzero(ok), shape[0])
+    field = _field_bands(readings, th, ref_o)
     out = {}
     for j in range(p, q + 1):
         x = pixels(j)
         num = np.bincount(band, (x - old)[changed] * d[changed], minlength=n_bands)
         out[j] = Bands(v0, v1, np.clip(num[ok] / dd[ok], 0, 1))
+        if field is not None:
+            out[j] = out[j].plus(_until_white(field(th[j]), readout_sign, later=j > p))
     return out
+
+
+def _until_white(b: Bands, readout_sign: int, later: bool) -> Bands:
+    """The field's bands that show its start alone: in the order the rows are read, those
+    up to the first fully white one (the rows after it may show the pulse's end, one
+    refresh later). Without a white band the last frame with the old marker shows the
+    start alone (black, then rising); a `later` frame may show the pulse's end in every
+    row (falling, then black: a refresh is 7 ms at 144 Hz), so none of its bands is kept."""
+    order = np.argsort(readout_sign * b.v, kind="stable")
+    white = np.flatnonzero(b.a[order] >= 1 - PURE)
+    if not len(white):
+        return _no_bands() if later else b
+    keep = order[: white[0] + 1]
+    return Bands(b.v0[keep], b.v1[keep], b.a[keep])
+
+
+def _no_bands() -> Bands:
+    return Bands(np.zeros(0), np.zeros(0), np.zeros(0))
+
+
+def _band_rows(k: np.ndarray, height: int) -> tuple[np.ndarray, np.ndarray]:
+    """Rows [v0, v1) of bands k, as fractions of the height about the middle."""
+    return k * BAND_ROWS / height - 0.5, np.minimum((k + 1) * BAND_ROWS, height) / height - 0.5
+
+
+def _field_bands(
+    readings: FieldReadings, thumbs: Mapping[int, np.ndarray], ref: int
+) -> Callable[[np.ndarray], Bands] | None:
+    """Thumbnail -> the timing field's bands (its fraction of white, in light through frame
+    `ref`'s ramp, `ref` being the pure old frame), or None when the field cannot be read.
+    The field, black until the change, shows its start exactly as the marker does, over
+    rows the marker's changing modules do not reach (the field spans the screen's
+    height); `_until_white` leaves out the rows that may show its end."""
+    if not readings.bands:
+        return None
+    shape = thumbs[ref].shape
+    inside = readings.field_interior(ref, shape)
+    if inside is None:
+        return None
+    idx = np.flatnonzero(inside.ravel())
+    band = (idx // shape[1]) // BAND_ROWS
+    count = np.bincount(band, minlength=-(-shape[0] // BAND_ROWS))
+
+    def light(thumb: np.ndarray) -> np.ndarray:
+        total = np.bincount(band, readings.linearize(ref, thumb).ravel()[idx], len(count))
+        return total / np.maximum(count, 1)
+
+    # a band that is not black before the change is not the field (a page with a shorter
+    # field, glare, something in front of the screen)
+    ok = (count >= BAND_MIN_PX) & (light(thumbs[ref]) < PURE)
+    if not ok.any():
+        return None
+    v0, v1 = _band_rows(np.flatnonzero(ok), shape[0])
+    return lambda thumb: Bands(v0, v1, np.clip(light(thumb)[ok], 0, 1))
 
 
 def _slope(b: Bands) -> float | None:
@@ -308,9 +374,18 @@ def readout_ratio(frames: FrameIds, readings: FieldReadings = NO_FIELD) -> tuple
     when the frames show no such slope (a global shutter, or no blends at all)."""
     if frames.thumbs is None:
         return None
+    for sign in (1, -1):  # the timing field's bands are cut in the order the rows are read
+        got = _ratio(frames, readings, sign)
+        if got is None or got[0] * sign > 0:
+            return got
+    return None
+
+
+def _ratio(frames: FrameIds, readings: FieldReadings, sign: int) -> tuple[float, int] | None:
+    """`readout_ratio` with the rows taken as read in the order `sign` says."""
     slopes, sloped = [], []
     for change in _straddles(frames):
-        for b in _band_fractions(frames, readings, change).values():
+        for b in _band_fractions(frames, readings, change, sign).values():
             k = _slope(b)
             if k is not None:
                 slopes.append(k)
@@ -378,7 +453,7 @@ def _rolling_rows(
     if ref_o == p or ref_n == q:
         return None
     lo, hi, pts = [], [], []
-    for j, b in _band_fractions(frames, readings, change).items():
+    for j, b in _band_fractions(frames, readings, change, 1 if rho > 0 else -1).items():
         if not len(b.a):
             continue
         u_lo, u_hi, u_best = frame_interval(b, rho)
@@ -468,7 +543,7 @@ def fit_exposure(
         return None
     s_ms, w = pts.s[sel] * 1e3, pts.w[sel]
     mid = (pi.lo[ip][k] + pi.hi[ip][k]) * 0.5e3
-    var = ((pi.hi[ip][k] - pi.lo[ip][k]) * 1e3) ** 2 / 12 + (FIELD_SD * max_s * 1e3) ** 2 / 3
+    var = ((pi.hi[ip][k] - pi.lo[ip][k]) * 1e3) ** 2 / 12 + _point_var_ms2(max_s, prior)
     # one offset per sync phase (the drift within a phase is < 0.3 ms at 100 ppm), one e
     order = np.argsort(s_ms)
     phase = np.empty(len(s_ms), int)
@@ -488,6 +563,16 @@ def fit_exposure(
         keep[-1] |= prior is not None  # the prior is not an outlier
     e = float(x[-1]) * 1e-3
     return e if 0 <= e <= max_s else None
+
+
+def _point_var_ms2(max_s: float, prior: tuple[float, float] | None) -> float:
+    """Variance (ms^2) of a GoPro blend's c = s + e w from the error of w: a whole-marker
+    blend's w is off by up to FIELD_SD at an exposure anywhere in [0, max_s]; a rolling
+    shutter's bands (the fit with the readout `prior`) place their change far better
+    (BAND_POINT_SD, at the prior's e plus two sd)."""
+    if prior is None:
+        return (FIELD_SD * max_s * 1e3) ** 2 / 3
+    return (BAND_POINT_SD * (prior[0] + 2 * prior[1]) * 1e3) ** 2
 
 
 def _solve(c, a_ub, b_ub, bounds) -> np.ndarray:

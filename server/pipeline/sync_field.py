@@ -43,10 +43,15 @@ class FieldReadings:
     fraction: dict[int, float]
     knots: dict[int, np.ndarray]
     corners: dict[int, np.ndarray]
+    bands: bool = True  # a rolling shutter's bands read the field row by row too
 
     def without_fractions(self) -> FieldReadings:
         """The ramp and corners alone (linearised blends, no timing rows)."""
-        return FieldReadings({}, self.knots, self.corners)
+        return FieldReadings({}, self.knots, self.corners, self.bands)
+
+    def without_bands(self) -> FieldReadings:
+        """The same, but a rolling shutter's bands leave the field out."""
+        return FieldReadings(self.fraction, self.knots, self.corners, bands=False)
 
     def field_mask(self, j: int, shape: tuple[int, int]) -> np.ndarray | None:
         """True outside the timing field (with half a module around it) in frame j's
@@ -61,6 +66,22 @@ class FieldReadings:
         poly = cv2.perspectiveTransform(box, h)[0]
         mask = np.ones(shape, np.uint8)
         cv2.fillConvexPoly(mask, np.round(poly).astype(np.int32), 0)
+        return mask.astype(bool)
+
+    def field_interior(self, j: int, shape: tuple[int, int]) -> np.ndarray | None:
+        """True on the timing field's pixels (MARGIN in from its edges) in frame j's
+        thumbnail, or None without its corners or its ramp (the field is read in light)."""
+        c = self.corners.get(j)
+        if c is None or j not in self.knots:
+            return None
+        h = cv2.getPerspectiveTransform(_SQUARE, c.astype(np.float32))
+        x0, y0, x1, y1 = FIELD_BOX
+        box = np.array([[[x0 + MARGIN, y0 + MARGIN], [x1 - MARGIN, y0 + MARGIN],
+                         [x1 - MARGIN, y1 - MARGIN], [x0 + MARGIN, y1 - MARGIN]]],
+                       np.float32)  # fmt: skip
+        poly = cv2.perspectiveTransform(box, h)[0]
+        mask = np.zeros(shape, np.uint8)
+        cv2.fillConvexPoly(mask, np.round(poly).astype(np.int32), 1)
         return mask.astype(bool)
 
     def linearize(self, j: int, image: np.ndarray) -> np.ndarray:

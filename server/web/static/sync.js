@@ -9,7 +9,7 @@
   const canvas = document.getElementById("screen");
   const ctx = canvas.getContext("2d");
   const NO_REPEAT_MS = 60000;
-  const FIELD_BOX = [-3.0, 0.0, -1.5, 6.0];
+  const FIELD_BOX = [-3.0, -0.75, -1.5, 6.75];
   const RAMP_X = [7.5, 9.0];
   const RAMP_LEVELS = [0, 0.25, 0.5, 0.75, 1];
   const BAYER4 = [0, 8, 2, 10, 12, 4, 14, 6, 3, 11, 1, 9, 15, 7, 13, 5];

@@ -2,12 +2,23 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
 from server.pipeline.sync import READOUT_PRIOR_S, read_sync, run_sync
-from server.pipeline.sync_exposure import readout_ratio
+from server.pipeline.sync_detect import detect_gopro
+from server.pipeline.sync_exposure import (
+    PURE,
+    Bands,
+    _field_bands,
+    _straddles,
+    _until_white,
+    readout_ratio,
+)
 from server.pipeline.sync_field import read_field
+from server.pipeline.video import probe_chapters, session_gopro_files
 from shared.sync_markers import MarkerSchedule, SyncScreen
 from synth.gopro_session import ScreenView, SessionSpec, generate_session
 
@@ -55,6 +66,76 @@ def test_row_bands_beat_a_gopro_locked_to_the_display(locked):
     assert gopro.readout_s == pytest.approx(READOUT_PRIOR_S, rel=0.05)
     assert "readout prior" in gopro.exposure_source
     assert not any("locked" in w for w in result.warnings)  # the bands do see blends
+
+
+# The same lock with the changes drawn 14.5 ms after a GoPro frame's first row starts
+# (jitter off, so every change falls there): after the exposures of every row the
+# marker's changing modules cover, inside those of the timing field's lowest rows (the
+# field spans the screen's height).
+FIELD_ONLY = replace(LOCKED, gopro_delay_s=1.510, display_jitter_s=0.0)
+
+
+@pytest.fixture(scope="module")
+def field_only(tmp_path_factory):
+    return generate_session(tmp_path_factory.mktemp("field-only"), FIELD_ONLY)
+
+
+def test_the_timing_fields_rows_see_a_change_the_markers_rows_miss(field_only):
+    """Read from the marker alone no band sees a change: the aligner falls back to a global
+    shutter at half a frame's exposure, and warns of the lock. The field's bands see every
+    change, so the readout is measured and the error is what the readout prior costs at
+    the field's lowest rows (2.5 ms * ~0.4, plus the exposure the prior gives)."""
+    marker_only = run_sync(field_only.session_dir, field_bands=False)
+    assert _error_ms(marker_only, field_only) > 3.0
+    assert any("locked" in w for w in marker_only.warnings)
+    result = run_sync(field_only.session_dir)
+    assert _error_ms(result, field_only) < 2.0
+    gopro = read_sync(field_only.session_dir).gopro
+    assert gopro.readout_source.startswith("estimated")
+    assert not any("locked" in w for w in result.warnings)
+
+
+def test_a_recording_of_the_shorter_field_of_the_page_before(tmp_path, monkeypatch):
+    """The page before drew the field over the marker's height only, with the screen's
+    white above and below it: those rows are left out (not black before the change), the
+    field's own rows are read, and the session aligns as a recording of today's page does."""
+    full = generate_session(tmp_path / "today", LOCKED)
+    monkeypatch.setattr("shared.sync_markers.FIELD_BOX", (-3.0, 0.0, -1.5, 6.0))
+    session = generate_session(tmp_path / "before", LOCKED)
+    assert _error_ms(run_sync(session.session_dir), session) < 1.0
+    raw = session.session_dir / "raw"
+    frames = detect_gopro(probe_chapters(session_gopro_files(raw)))
+    readings = read_field(frames.thumbs, frames.corners)
+    heights = []
+    for _, _, ref_o, _ in list(_straddles(frames))[:20]:
+        before = _field_bands(readings, frames.thumbs, ref_o)(frames.thumbs[ref_o])
+        assert np.all(before.a < PURE)  # the screen's white is not taken for the field
+        heights.append(float(np.sum(before.v1 - before.v0)))
+    # today's field spans 6.9 modules inside its margins, the old one 5.4 of them
+    frames = detect_gopro(probe_chapters(session_gopro_files(full.session_dir / "raw")))
+    readings = read_field(frames.thumbs, frames.corners)
+    ref_o = next(iter(_straddles(frames)))[2]
+    today = _field_bands(readings, frames.thumbs, ref_o)(frames.thumbs[ref_o])
+    assert np.median(heights) == pytest.approx(np.sum(today.v1 - today.v0) * 5.4 / 6.9, rel=0.2)
+
+
+def test_the_fields_rows_are_read_up_to_its_first_white_band():
+    """A frame's field rows, in the order they are read: black, rising (the change inside
+    their exposure), white, falling (the pulse's end), black. Only those up to the first
+    white show the change alone; read bottom up, the order turns; a frame after the last
+    old one with no white band may show the end only, and gives nothing."""
+    a = np.array([0.0, 0.0, 0.4, 0.8, 1.0, 1.0, 0.5, 0.0])
+    v0 = np.linspace(-0.4, 0.3, len(a))
+    bands = Bands(v0, v0 + 0.1, a)
+    assert _until_white(bands, 1, later=False).a.tolist() == [0.0, 0.0, 0.4, 0.8, 1.0]
+    up = Bands(v0, v0 + 0.1, a[::-1].copy())
+    kept = _until_white(up, -1, later=False)
+    assert kept.a.tolist() == [0.0, 0.0, 0.4, 0.8, 1.0]  # in the order read
+    assert sorted(kept.v0.tolist()) == v0[3:].tolist()  # the lowest five rows
+    ending = Bands(v0, v0 + 0.1, np.array([0.6, 0.3, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]))
+    assert len(_until_white(ending, 1, later=True).a) == 0
+    rising = Bands(v0, v0 + 0.1, ending.a[::-1].copy())  # the last old frame: kept whole
+    assert _until_white(rising, 1, later=False).a.tolist() == rising.a.tolist()
 
 
 def test_global_shutter_shows_no_readout(two_phase):
