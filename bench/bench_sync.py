@@ -222,18 +222,20 @@ def hard_table(
     display_hz: float | None = None,
     gopro_fps: float | None = None,
     first_seed: int = 100,
+    scanout_s: float | None = None,
 ) -> None:
     """The card's conditions: the sync camera at 30 fps or detuned in sync phases, the GoPro
     with a `readout_s` rolling shutter (0: global), each session aligned in every `modes`;
     `display_hz` replaces the per-seed ~60 Hz display, `gopro_fps` the GoPro's 59.94 fps."""
     rates = (None, DITHER_FPS) if dither_fps is None else (dither_fps,)
-    others = {"display_hz": display_hz, "gopro_fps": gopro_fps}
+    others = {"display_hz": display_hz, "gopro_fps": gopro_fps, "display_scanout_s": scanout_s}
     others = {k: v for k, v in others.items() if v is not None}
     for fps in rates:
         what = "30 fps throughout" if fps is None else f"{fps:g} fps in sync phases"
         what += f", GoPro readout {readout_s * 1e3:g} ms"
         what += "" if display_hz is None else f", display {display_hz:g} Hz"
         what += "" if gopro_fps is None else f", GoPro {gopro_fps:g} fps"
+        what += "" if not scanout_s else f", display scan-out {scanout_s * 1e3:g} ms"
         print(f"accuracy, card's conditions (30 fps / ~60 Hz, 6 s phases), sync camera {what}:")
         errors = accuracy(
             6.0,
@@ -357,6 +359,12 @@ def main(argv: list[str] | None = None) -> None:
         help="the card's-conditions display's refresh (default: 59.94-60.02 Hz drawn per seed)",
     )
     ap.add_argument(
+        "--scanout-ms",
+        type=float,
+        default=None,
+        help="the card's-conditions display updates its rows top to bottom over this (0)",
+    )
+    ap.add_argument(
         "--gopro-fps", type=float, default=None, help="the card's-conditions GoPro's rate (59.94)"
     )
     ap.add_argument(
@@ -380,7 +388,8 @@ def main(argv: list[str] | None = None) -> None:
         modes = (Mode(False, False), DEFAULT, Mode(False, True, field_bands=False))
         modes += (Mode(True, True),) if args.field else ()
         hard_table(args.hard_seeds, args.dither_fps, args.readout_ms * 1e-3, modes,
-                   args.display_hz, args.gopro_fps, args.first_seed)  # fmt: skip
+                   args.display_hz, args.gopro_fps, args.first_seed,
+                   None if args.scanout_ms is None else args.scanout_ms * 1e-3)  # fmt: skip
     if not args.skip_accuracy and not args.skip_easy:
         phase = 10.0 if args.quick else 15.0
         print(f"accuracy, start + end sync phases of {phase:.0f} s:")

@@ -93,6 +93,7 @@ class ScreenView:
         blur: float = 0.8,
         noise: float = 3.0,
         field: bool = True,
+        scanout_ns: int = 0,
     ) -> None:
         self.screen = screen
         self.size = size
@@ -100,6 +101,9 @@ class ScreenView:
         self.field = field
         rng = np.random.default_rng(seed)
         self.homography = _pose(rng, size)
+        # an LCD updates its rows top to bottom: the pixel showing screen height y (0 at the
+        # top, 1 at the bottom) shows a change scanout_ns * y after it was drawn
+        self.scan_delay = scanout_ns * _screen_heights(self.homography, size)
         self.noise = rng.normal(0, noise, (4, size[1], size[0])).astype(np.float32)
         self.rng = rng
         self._base = lru_cache(maxsize=8)(self._render_base)
@@ -121,20 +125,34 @@ class ScreenView:
         (0: a global shutter, every row over [t0, t1)).
         """
         h = self.size[1]
-        shift = readout_ns * np.arange(h) / h  # each row's delay (ns)
-        bounds = [t0_ns, *self.screen.state_changes_between(t0_ns + 1, t1_ns + readout_ns)]
+        # each pixel's window, in the time of what the screen was drawn: its row's delay
+        # less the screen's scan-out delay where it looks
+        shift = readout_ns * np.arange(h)[:, None] / h - self.scan_delay
+        early = t0_ns - int(self.scan_delay.max())
+        bounds = [early, *self.screen.state_changes_between(early + 1, t1_ns + readout_ns)]
         bounds.append(t1_ns + readout_ns)
         exposure = max(1, t1_ns - t0_ns)
         img = np.zeros(self.size[::-1], np.float32)
         for a, b in zip(bounds[:-1], bounds[1:], strict=True):
-            # overlap of [a, b) with each row's window [t0 + shift, t1 + shift)
+            # overlap of [a, b) with each pixel's window [t0 + shift, t1 + shift)
             w = np.clip(np.minimum(b, t1_ns + shift) - np.maximum(a, t0_ns + shift), 0, None)
             if np.any(w > 0):
-                w = (w / exposure).astype(np.float32)[:, None]
+                w = (w / exposure).astype(np.float32)
                 img += w * self._base(self.screen.state_at(a))
         code = 255 * np.power(np.clip(img, 0, 1), 1 / GAMMA)
         code += self.noise[int(self.rng.integers(len(self.noise)))]
         return np.clip(code + 0.5, 0, 255).astype(np.uint8)
+
+
+def _screen_heights(homography: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """Per image pixel, the height on the screen canvas it looks at (0 top, 1 bottom)."""
+    w, h = size
+    ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
+    pts = cv2.perspectiveTransform(
+        np.stack([xs, ys], -1).reshape(1, -1, 2), np.linalg.inv(homography)
+    )
+    y = pts[0, :, 1].reshape(h, w) / (SCREEN_MODULES[1] * MODULE_PX)
+    return np.clip(y, 0, 1).astype(np.float64)
 
 
 def _pose(rng: np.random.Generator, size: tuple[int, int]) -> np.ndarray:
@@ -235,6 +253,7 @@ def gopro_frames(
     scene: Scene | None = None,
     field: bool = True,
     readout_s: float = 0.0,
+    scanout_s: float = 0.0,
 ) -> Iterator[tuple[int, np.ndarray]]:
     """(index, image) of GoPro frames whose session time is in one of `keep` (all if None).
 
@@ -243,7 +262,7 @@ def gopro_frames(
     `readout_s`: the rolling shutter's readout, top row to bottom row (0: global shutter);
     a frame's time is its top row's start of exposure.
     """
-    view = ScreenView(screen, size, seed, field=field)
+    view = ScreenView(screen, size, seed, field=field, scanout_ns=round(scanout_s * 1e9))
     phases = _phase_spans(screen)
     rate = float(video_rate(fps))
     for i in range(n_frames):
@@ -317,6 +336,7 @@ class SessionSpec:
     dwell_ms: tuple[float, float] = (80.0, 160.0)
     display_hz: float | None = None  # changes drawn at this refresh rate (None: exactly on time)
     display_jitter_s: float = 0.0  # sd of the page's timer before the refresh picks a change up
+    display_scanout_s: float = 0.0  # the display updates its rows top to bottom over this
     gopro_shutter_tagged: bool = True  # False: no shutter tag, the aligner must not know it
     pi_sync_fps: float | None = None  # the sync camera's rate during sync phases (dithering)
     timing_field: bool = True  # the screen shows the timing field and ramp beside the marker
@@ -439,7 +459,8 @@ def _write_mcap(
     episodes: list[tuple[int, int]],
 ) -> dict[str, int]:
     rng = random.Random(spec.seed)
-    view = ScreenView(screen, spec.pi_size, spec.seed + 1, field=spec.timing_field)
+    view = ScreenView(screen, spec.pi_size, spec.seed + 1, field=spec.timing_field,
+                      scanout_ns=round(spec.display_scanout_s * 1e9))  # fmt: skip
     exposure_ns = round((spec.pi_exposure_us or 0.5e6 / spec.pi_fps) * 1e3)
     counts = {"sync": 0, "tactile_left": 0, "tactile_right": 0}
     tactile = {n: _tactile_jpeg(n) for n in ("tactile_left", "tactile_right")}
@@ -510,6 +531,7 @@ def generate_session(root: Path, spec: SessionSpec) -> SyntheticSession:
         scene=spec.scene,
         field=spec.timing_field,
         readout_s=spec.gopro_readout_s,
+        scanout_s=spec.display_scanout_s,
     )
     write_gopro_chapters(
         frames,

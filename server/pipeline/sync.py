@@ -47,6 +47,9 @@ PLAUSIBLE_DRIFT_PPM = 100.0  # GoPro clocks: users report ~40 ppm
 BAD_INTERVAL_S = 0.002  # a frame interval this far from a whole number of periods is bad
 MAX_BAD_INTERVALS = 0.2
 MAX_UNCERTAINTY_MS = 8.0  # posterior sd of the aligned time beyond which the fit is refused
+# a feasible region narrower than this means the brackets contradict one another: the
+# footage's timing is not what the aligner models (docs/benchmarks.md, "Alignment")
+MIN_FEASIBLE_WIDTH_MS = 0.05
 MIN_BLENDS = 5  # blended GoPro changes needed to estimate its exposure
 GOPRO_LOCK_FRACTION = 0.05  # fewer blended changes than this: the GoPro locks to the display
 PHASE_WARN_Z = 3.0  # a phase this many sds off the mapping gets a warning
@@ -321,6 +324,7 @@ def align(
         refresh_lock_warnings(pi_frames)
         + gopro_lock_warnings(gp_frames, len(gp), rho, gp_readings)
         + phase_disagreement(phases)
+        + contradiction_warnings(width * 1e3)
     )
     return _result(
         ref_ns,
@@ -416,6 +420,20 @@ def phase_offsets(m: Matches, mapping: sync_fit.Mapping) -> list[PhaseOffset]:
             )
         )
     return out
+
+
+def contradiction_warnings(feasible_width_ms: float) -> list[str]:
+    """A warning when the matched changes' brackets leave (almost) no mapping that meets
+    them all: their model does not hold for this footage, and the posterior sd, squeezed
+    into that sliver, understates the error (measured: 0.4-9.6 ms off with an sd of 0.00)."""
+    if feasible_width_ms >= MIN_FEASIBLE_WIDTH_MS:
+        return []
+    return [
+        f"the matched changes' brackets leave no room for one mapping (feasible width "
+        f"{feasible_width_ms:.2f} ms): the cameras' timing is not what the aligner models "
+        "(a display's scan-out, a GoPro rate locked 2:1 to the refresh), so uncertainty_ms "
+        "understates the error; record the sync phases on another screen or refresh rate"
+    ]
 
 
 def phase_disagreement(phases: list[PhaseOffset]) -> list[str]:

@@ -162,3 +162,43 @@ def test_rolling_shutter_rows_see_their_own_window():
     # as a global shutter at t0 saw it; rows below 0.5 + e / (2 r) started after it: new
     assert np.abs(rolling[:40].astype(int) - top[:40]).max() <= 1
     assert np.abs(rolling[80:].astype(int) - top[80:]).max() > 50
+
+
+def test_a_scanned_out_screen_shows_a_change_lower_down_later():
+    """With a 16 ms scan-out, a 1 ms exposure 8 ms after the change sees the new marker in
+    the screen's upper part (updated by then) and the old one in its lower part."""
+    screen = SyncScreen(((0, MarkerSchedule.generate(2.0, 3)),))
+    c = screen.changes_between(200_000_000, 2**62)[0][0]
+    size, e, scan = (160, 120), 1_000_000, 16_000_000
+    view = ScreenView(screen, size, seed=1, noise=0.0, scanout_ns=scan)
+    height = view.scan_delay / scan  # the screen height each pixel looks at
+    plain = ScreenView(screen, size, seed=1, noise=0.0)
+    old = plain.frame(c - 5 * e, c - 4 * e).astype(int)
+    new = plain.frame(c + 20 * e, c + 21 * e).astype(int)
+    seen = view.frame(c + 8 * e, c + 9 * e).astype(int)
+    changed = np.abs(new - old) > 60
+    upper, lower = changed & (height < 0.45), changed & (height > 0.6) & (height < 1)
+    assert upper.sum() > 50 and lower.sum() > 50
+    assert np.abs(seen[upper] - new[upper]).max() <= 2
+    assert np.abs(seen[lower] - old[lower]).max() <= 2
+
+
+def test_a_displays_scan_out_is_not_modelled_and_sync_json_says_so(tmp_path):
+    """A display that updates its rows top to bottom over 16 ms (an LCD at 60 Hz) changes
+    the marker at each screen height at its own time, which the aligner does not model: the
+    brackets contradict one another, the posterior sd collapses, and sync.json warns. The
+    same session on a display without scan-out gets no such warning."""
+    spec = SessionSpec(
+        seed=41, duration_s=20.0, phase_s=6.0, drift_ppm=-30.0, pi_exposure_us=10_000,
+        display_hz=59.97, display_jitter_s=0.0015, gopro_shutter_tagged=False,
+        pi_sync_fps=29.5, dense_only_in_phases=True, tactile=False, gopro_readout_s=READOUT_S,
+    )  # fmt: skip
+    plain = generate_session(tmp_path / "plain", spec)
+    result = run_sync(plain.session_dir)
+    assert result.feasible_width_ms > 0.5
+    assert not any("no room" in w for w in result.warnings)
+    scanned = generate_session(tmp_path / "scan", replace(spec, display_scanout_s=0.016))
+    result = run_sync(scanned.session_dir)
+    assert result.feasible_width_ms < 0.05
+    assert any("no room for one mapping" in w for w in read_sync(scanned.session_dir).warnings)
+    assert _error_ms(result, scanned) > 4 * result.uncertainty_ms  # the sd understates it
