@@ -223,12 +223,14 @@ def hard_table(
     gopro_fps: float | None = None,
     first_seed: int = 100,
     scanout_s: float | None = None,
+    screen_fill: tuple[float, float] | None = None,
 ) -> None:
     """The card's conditions: the sync camera at 30 fps or detuned in sync phases, the GoPro
     with a `readout_s` rolling shutter (0: global), each session aligned in every `modes`;
     `display_hz` replaces the per-seed ~60 Hz display, `gopro_fps` the GoPro's 59.94 fps."""
     rates = (None, DITHER_FPS) if dither_fps is None else (dither_fps,)
-    others = {"display_hz": display_hz, "gopro_fps": gopro_fps, "display_scanout_s": scanout_s}
+    others = {"display_hz": display_hz, "gopro_fps": gopro_fps, "display_scanout_s": scanout_s,
+              "gopro_screen_fill": screen_fill}  # fmt: skip
     others = {k: v for k, v in others.items() if v is not None}
     for fps in rates:
         what = "30 fps throughout" if fps is None else f"{fps:g} fps in sync phases"
@@ -236,6 +238,11 @@ def hard_table(
         what += "" if display_hz is None else f", display {display_hz:g} Hz"
         what += "" if gopro_fps is None else f", GoPro {gopro_fps:g} fps"
         what += "" if not scanout_s else f", display scan-out {scanout_s * 1e3:g} ms"
+        what += (
+            ""
+            if screen_fill is None
+            else f", screen {screen_fill[0]:g}-{screen_fill[1]:g} of the GoPro's height"
+        )
         print(f"accuracy, card's conditions (30 fps / ~60 Hz, 6 s phases), sync camera {what}:")
         errors = accuracy(
             6.0,
@@ -365,6 +372,14 @@ def main(argv: list[str] | None = None) -> None:
         help="the card's-conditions display updates its rows top to bottom over this (0)",
     )
     ap.add_argument(
+        "--screen-fill",
+        type=float,
+        nargs=2,
+        default=None,
+        metavar=("MIN", "MAX"),
+        help="the card's-conditions screen's height in the GoPro's, drawn in [MIN, MAX] (0.55 0.7)",
+    )
+    ap.add_argument(
         "--gopro-fps", type=float, default=None, help="the card's-conditions GoPro's rate (59.94)"
     )
     ap.add_argument(
@@ -389,7 +404,8 @@ def main(argv: list[str] | None = None) -> None:
         modes += (Mode(True, True),) if args.field else ()
         hard_table(args.hard_seeds, args.dither_fps, args.readout_ms * 1e-3, modes,
                    args.display_hz, args.gopro_fps, args.first_seed,
-                   None if args.scanout_ms is None else args.scanout_ms * 1e-3)  # fmt: skip
+                   None if args.scanout_ms is None else args.scanout_ms * 1e-3,
+                   None if args.screen_fill is None else tuple(args.screen_fill))  # fmt: skip
     if not args.skip_accuracy and not args.skip_easy:
         phase = 10.0 if args.quick else 15.0
         print(f"accuracy, start + end sync phases of {phase:.0f} s:")

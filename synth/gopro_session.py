@@ -94,13 +94,14 @@ class ScreenView:
         noise: float = 3.0,
         field: bool = True,
         scanout_ns: int = 0,
+        fill: tuple[float, float] = (0.55, 0.7),
     ) -> None:
         self.screen = screen
         self.size = size
         self.blur = blur
         self.field = field
         rng = np.random.default_rng(seed)
-        self.homography = _pose(rng, size)
+        self.homography = _pose(rng, size, fill)
         # an LCD updates its rows top to bottom: the pixel showing screen height y (0 at the
         # top, 1 at the bottom) shows a change scanout_ns * y after it was drawn
         self.scan_delay = scanout_ns * _screen_heights(self.homography, size)
@@ -155,11 +156,12 @@ def _screen_heights(homography: np.ndarray, size: tuple[int, int]) -> np.ndarray
     return np.clip(y, 0, 1).astype(np.float64)
 
 
-def _pose(rng: np.random.Generator, size: tuple[int, int]) -> np.ndarray:
-    """A homography putting the screen canvas in view, turned and tilted a little."""
+def _pose(rng: np.random.Generator, size: tuple[int, int], fill: tuple[float, float]) -> np.ndarray:
+    """A homography putting the screen canvas in view, turned and tilted a little, its
+    height a fraction of the image's drawn from `fill`."""
     w, h = size
     sw, sh = SCREEN_MODULES[0] * MODULE_PX, SCREEN_MODULES[1] * MODULE_PX
-    side = h * rng.uniform(0.55, 0.7)
+    side = h * rng.uniform(*fill)
     angle = rng.uniform(-0.25, 0.25)
     centre = np.array([w / 2, h / 2]) + rng.uniform(-0.05, 0.05, 2) * [w, h]
     a = sw / sh / 2
@@ -254,6 +256,7 @@ def gopro_frames(
     field: bool = True,
     readout_s: float = 0.0,
     scanout_s: float = 0.0,
+    fill: tuple[float, float] = (0.55, 0.7),
 ) -> Iterator[tuple[int, np.ndarray]]:
     """(index, image) of GoPro frames whose session time is in one of `keep` (all if None).
 
@@ -262,7 +265,7 @@ def gopro_frames(
     `readout_s`: the rolling shutter's readout, top row to bottom row (0: global shutter);
     a frame's time is its top row's start of exposure.
     """
-    view = ScreenView(screen, size, seed, field=field, scanout_ns=round(scanout_s * 1e9))
+    view = ScreenView(screen, size, seed, field=field, scanout_ns=round(scanout_s * 1e9), fill=fill)
     phases = _phase_spans(screen)
     rate = float(video_rate(fps))
     for i in range(n_frames):
@@ -337,6 +340,7 @@ class SessionSpec:
     display_hz: float | None = None  # changes drawn at this refresh rate (None: exactly on time)
     display_jitter_s: float = 0.0  # sd of the page's timer before the refresh picks a change up
     display_scanout_s: float = 0.0  # the display updates its rows top to bottom over this
+    gopro_screen_fill: tuple[float, float] = (0.55, 0.7)  # the screen's height in the GoPro's
     gopro_shutter_tagged: bool = True  # False: no shutter tag, the aligner must not know it
     pi_sync_fps: float | None = None  # the sync camera's rate during sync phases (dithering)
     timing_field: bool = True  # the screen shows the timing field and ramp beside the marker
@@ -532,6 +536,7 @@ def generate_session(root: Path, spec: SessionSpec) -> SyntheticSession:
         field=spec.timing_field,
         readout_s=spec.gopro_readout_s,
         scanout_s=spec.display_scanout_s,
+        fill=spec.gopro_screen_fill,
     )
     write_gopro_chapters(
         frames,
