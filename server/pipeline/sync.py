@@ -50,6 +50,7 @@ MAX_UNCERTAINTY_MS = 8.0  # posterior sd of the aligned time beyond which the fi
 # a feasible region narrower than this means the brackets contradict one another: the
 # footage's timing is not what the aligner models (docs/benchmarks.md, "Alignment")
 MIN_FEASIBLE_WIDTH_MS = 0.05
+SCANOUT_WARN_S = 0.002  # a display scan-out longer than this gets a warning
 MIN_BLENDS = 5  # blended GoPro changes needed to estimate its exposure
 GOPRO_LOCK_FRACTION = 0.05  # fewer blended changes than this: the GoPro locks to the display
 PHASE_WARN_Z = 3.0  # a phase this many sds off the mapping gets a warning
@@ -158,6 +159,12 @@ class SyncResult(SyncFit):
         default=0.0, description="largest minus smallest of the phases' offset_ms"
     )
     residuals: list[SyncResidual]
+    display_scanout_s: float | None = Field(
+        default=None,
+        description="how long the display took to update its rows top to bottom, from the "
+        "slope of the sync camera's blends over its rows (None: no slope seen); the aligner "
+        "does not model it",
+    )
     sync_camera: CameraSummary
     gopro: CameraSummary
     gopro_files: list[str]
@@ -243,8 +250,9 @@ def run_sync(
     gp_frames = detect_gopro(chapters, spill_dir=work)
     end_s = chapters[-1].start_s + chapters[-1].duration_s
     result = align(
-        pi_frames, gp_frames, pi_exposure, gp_exposure, end_s, use_field, rolling, field_bands
-    )
+        pi_frames, gp_frames, pi_exposure, gp_exposure, end_s, use_field, rolling, field_bands,
+        pi_readout_s=(stream.readout_us or 0) * 1e-6,
+    )  # fmt: skip
     result.gopro_files = [p.name for p in paths]
     save_model(work / SYNC_JSON, result)
     return result
@@ -264,6 +272,7 @@ def align(
     use_field: bool = False,
     rolling: bool = True,
     field_bands: bool = True,
+    pi_readout_s: float = 0.0,
 ) -> SyncResult:
     """The mapping from per-frame ids of both cameras (pure; raises SyncError).
 
@@ -273,22 +282,23 @@ def align(
     docs/benchmarks.md, "Alignment"). With `rolling`, a GoPro whose blends change with the
     row (a rolling shutter) is read band by band at the readout they show, the timing
     field's rows among the bands unless `field_bands` is False; without `rolling`, as a
-    global shutter (the aligner before it, kept measurable).
+    global shutter (the aligner before it, kept measurable). `pi_readout_s`: the sync
+    camera's own rolling-shutter readout, for telling the display's scan-out from it.
     """
     pi_frames = distrust_bad_timestamps(pi_frames)
     ref_ns = int(pi_frames.times[0])
     pi_s = (pi_frames.times - ref_ns).astype(np.float64) * 1e-9
     pi = sync_fit.extract_changes(pi_s, pi_frames.ids, pi_exposure[:2])
-    pi_field = gp_field = 0
+    pi_field, scanout = 0, None
     if pi_frames.thumbs is not None and pi_exposure[0] == pi_exposure[1]:
         frames = replace(pi_frames, times=pi_s)
-        blends = sync_exposure.blend_changes(
-            frames, _readings(frames, use_field), exposure_max_s=pi_exposure[1]
-        )
+        readings = _readings(frames, use_field)
+        blends = sync_exposure.blend_changes(frames, readings, exposure_max_s=pi_exposure[1])
         pi, pi_field = blends.at(pi_exposure[0]), blends.field_changes
+        scanout = display_scanout_s(frames, readings, pi_exposure[0], pi_readout_s)
     gp = sync_fit.extract_changes(gp_frames.times, gp_frames.ids, gp_exposure[:2])
     _require_phase(pi_frames, gp_frames, pi, gp)
-    gp_readout, rho, gp_readings = None, None, sync_field.NO_FIELD
+    gp_readout, rho, gp_readings, gp_field = None, None, sync_field.NO_FIELD, 0
     if gp_frames.thumbs is not None:
         if gp_exposure[0] != gp_exposure[1] and len(gp_frames.times) > 2:
             period = float(np.median(np.diff(gp_frames.times)))  # the clip may have gaps
@@ -325,6 +335,7 @@ def align(
         + gopro_lock_warnings(gp_frames, len(gp), rho, gp_readings)
         + phase_disagreement(phases)
         + contradiction_warnings(width * 1e3)
+        + scanout_warnings(scanout)
     )
     return _result(
         ref_ns,
@@ -335,6 +346,7 @@ def align(
         uncertainty_ms=sd_ms,
         n_seen_both=n_seen,
         warnings=warnings,
+        display_scanout_s=scanout,
         phases=phases,
         phase_spread_ms=max(p.offset_ms for p in phases) - min(p.offset_ms for p in phases),
         drift_unknown_error_ms=None if estimate_scale else _drift_unknown_ms(matches, t_end),
@@ -420,6 +432,35 @@ def phase_offsets(m: Matches, mapping: sync_fit.Mapping) -> list[PhaseOffset]:
             )
         )
     return out
+
+
+def display_scanout_s(
+    frames: FrameIds, readings: sync_field.FieldReadings, exposure_s: float, readout_s: float
+) -> float | None:
+    """The display's scan-out S (s, top row of the screen to its bottom row), from the slope
+    rho of the sync camera's blends over its rows (`sync_exposure.readout_ratio`): a row at
+    screen height y changes S y late, so rho = (readout - S dy/dv) / exposure, dy/dv being
+    the screen's height over the image's (8 / 6 of the marker's, its corners say). None when
+    its blends show no slope."""
+    ratio = sync_exposure.readout_ratio(frames, readings)
+    if ratio is None or not frames.corners or frames.thumbs is None:
+        return None
+    height = next(iter(frames.thumbs.values())).shape[0]
+    c = np.array(list(frames.corners.values()))  # (frames, 4, 2): the marker's square
+    marker_rows = float(np.median(((c[:, 3, 1] - c[:, 0, 1]) + (c[:, 2, 1] - c[:, 1, 1])) / 2))
+    dy_dv = (6 / 8) * height / marker_rows
+    return (readout_s - ratio[0] * exposure_s) / dy_dv
+
+
+def scanout_warnings(scanout_s: float | None) -> list[str]:
+    """A warning when the sync camera saw the display update its rows over a while."""
+    if scanout_s is None or abs(scanout_s) < SCANOUT_WARN_S:
+        return []
+    return [
+        f"the display updated its rows over {scanout_s * 1e3:.1f} ms (its scan-out, seen in "
+        "the sync camera's blends): the aligner does not model it and can be off by several "
+        "ms (docs/benchmarks.md, Alignment)"
+    ]
 
 
 def contradiction_warnings(feasible_width_ms: float) -> list[str]:

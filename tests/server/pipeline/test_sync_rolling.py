@@ -186,8 +186,9 @@ def test_a_scanned_out_screen_shows_a_change_lower_down_later():
 def test_a_displays_scan_out_is_not_modelled_and_sync_json_says_so(tmp_path):
     """A display that updates its rows top to bottom over 16 ms (an LCD at 60 Hz) changes
     the marker at each screen height at its own time, which the aligner does not model: the
-    brackets contradict one another, the posterior sd collapses, and sync.json warns. The
-    same session on a display without scan-out gets no such warning."""
+    brackets contradict one another, the posterior sd collapses, and sync.json warns, and
+    says the scan-out the sync camera's blends show. The same session on a display without
+    scan-out gets neither warning."""
     spec = SessionSpec(
         seed=41, duration_s=20.0, phase_s=6.0, drift_ppm=-30.0, pi_exposure_us=10_000,
         display_hz=59.97, display_jitter_s=0.0015, gopro_shutter_tagged=False,
@@ -196,9 +197,14 @@ def test_a_displays_scan_out_is_not_modelled_and_sync_json_says_so(tmp_path):
     plain = generate_session(tmp_path / "plain", spec)
     result = run_sync(plain.session_dir)
     assert result.feasible_width_ms > 0.5
-    assert not any("no room" in w for w in result.warnings)
+    assert not any("no room" in w or "scan-out" in w for w in result.warnings)
+    assert result.display_scanout_s is None  # no slope in the sync camera's blends
     scanned = generate_session(tmp_path / "scan", replace(spec, display_scanout_s=0.016))
     result = run_sync(scanned.session_dir)
     assert result.feasible_width_ms < 0.05
-    assert any("no room for one mapping" in w for w in read_sync(scanned.session_dir).warnings)
+    said = read_sync(scanned.session_dir)
+    assert any("no room for one mapping" in w for w in said.warnings)
     assert _error_ms(result, scanned) > 4 * result.uncertainty_ms  # the sd understates it
+    # the sync camera (a global shutter, its exposure known) measures the scan-out
+    assert said.display_scanout_s == pytest.approx(0.016, rel=0.15)
+    assert any("updated its rows over" in w for w in said.warnings)
