@@ -64,6 +64,7 @@ SESSION_EPOCH_NS = 1_765_620_000_000_000_000  # 2025-12-13, so timestamps read l
 MODULE_PX = 30  # one marker module in screen pixels before warping
 SCREEN_WHITE, SCREEN_BLACK, ROOM = 0.9, 0.02, 0.04  # linear light
 GAMMA = 2.2  # the cameras' response: code = 255 * light ** (1 / GAMMA)
+SCREEN_FILL = (0.55, 0.7)  # the screen's height in a camera's image, drawn per view
 
 
 Scene = Callable[[int], np.ndarray]  # session ns -> grey frame, for the GoPro between phases
@@ -94,7 +95,7 @@ class ScreenView:
         noise: float = 3.0,
         field: bool = True,
         scanout_ns: int = 0,
-        fill: tuple[float, float] = (0.55, 0.7),
+        fill: tuple[float, float] = SCREEN_FILL,
     ) -> None:
         self.screen = screen
         self.size = size
@@ -103,8 +104,13 @@ class ScreenView:
         rng = np.random.default_rng(seed)
         self.homography = _pose(rng, size, fill)
         # an LCD updates its rows top to bottom: the pixel showing screen height y (0 at the
-        # top, 1 at the bottom) shows a change scanout_ns * y after it was drawn
-        self.scan_delay = scanout_ns * _screen_heights(self.homography, size)
+        # top, 1 at the bottom) shows a change scanout_ns * y after it was drawn (without a
+        # scan-out, one column of zeros, so that frames stay row by row)
+        self.scan_delay = (
+            scanout_ns * _screen_heights(self.homography, size)
+            if scanout_ns
+            else np.zeros((size[1], 1))
+        )
         self.noise = rng.normal(0, noise, (4, size[1], size[0])).astype(np.float32)
         self.rng = rng
         self._base = lru_cache(maxsize=8)(self._render_base)
@@ -256,7 +262,7 @@ def gopro_frames(
     field: bool = True,
     readout_s: float = 0.0,
     scanout_s: float = 0.0,
-    fill: tuple[float, float] = (0.55, 0.7),
+    fill: tuple[float, float] = SCREEN_FILL,
 ) -> Iterator[tuple[int, np.ndarray]]:
     """(index, image) of GoPro frames whose session time is in one of `keep` (all if None).
 
@@ -340,7 +346,7 @@ class SessionSpec:
     display_hz: float | None = None  # changes drawn at this refresh rate (None: exactly on time)
     display_jitter_s: float = 0.0  # sd of the page's timer before the refresh picks a change up
     display_scanout_s: float = 0.0  # the display updates its rows top to bottom over this
-    gopro_screen_fill: tuple[float, float] = (0.55, 0.7)  # the screen's height in the GoPro's
+    gopro_screen_fill: tuple[float, float] = SCREEN_FILL  # the screen's height in the GoPro's
     gopro_shutter_tagged: bool = True  # False: no shutter tag, the aligner must not know it
     pi_sync_fps: float | None = None  # the sync camera's rate during sync phases (dithering)
     timing_field: bool = True  # the screen shows the timing field and ramp beside the marker

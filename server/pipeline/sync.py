@@ -298,20 +298,20 @@ def align(
         scanout = display_scanout_s(frames, readings, pi_exposure[0], pi_readout_s)
     gp = sync_fit.extract_changes(gp_frames.times, gp_frames.ids, gp_exposure[:2])
     _require_phase(pi_frames, gp_frames, pi, gp)
-    gp_readout, rho, gp_readings, gp_field = None, None, sync_field.NO_FIELD, 0
+    gp_readout, gp_blended, gp_field = None, None, 0
     if gp_frames.thumbs is not None:
         if gp_exposure[0] != gp_exposure[1] and len(gp_frames.times) > 2:
             period = float(np.median(np.diff(gp_frames.times)))  # the clip may have gaps
             gp_exposure = (0.0, min(gp_exposure[1], period), gp_exposure[2])
-        gp_readings = _readings(gp_frames, use_field)
-        gp_readings = gp_readings if field_bands else gp_readings.without_bands()
-        ratio = sync_exposure.readout_ratio(gp_frames, gp_readings) if rolling else None
+        readings = _readings(gp_frames, use_field)
+        readings = readings if field_bands else readings.without_bands()
+        ratio = sync_exposure.readout_ratio(gp_frames, readings) if rolling else None
         rho = None if ratio is None else ratio[0]
         blends = sync_exposure.blend_changes(
-            gp_frames, gp_readings, exposure_max_s=gp_exposure[1], readout_ratio=rho
+            gp_frames, readings, exposure_max_s=gp_exposure[1], readout_ratio=rho
         )
         gp, gp_exposure = _blend_brackets(pi, blends, gp_exposure, rho)
-        gp_field = blends.field_changes
+        gp_blended, gp_field = blends.blended, blends.field_changes
         gp_readout = _readout(ratio, gp_exposure[0]) if rolling else (0.0, "not looked for")
     matches, n_seen = _robust_matches(pi, gp)
     estimate_scale = _spans_drift(matches)
@@ -332,7 +332,7 @@ def align(
     phases = phase_offsets(matches.take(fit.inliers), fit.mapping)
     warnings = (
         refresh_lock_warnings(pi_frames)
-        + gopro_lock_warnings(gp_frames, len(gp), rho, gp_readings)
+        + gopro_lock_warnings(gp_blended, len(gp))
         + phase_disagreement(phases)
         + contradiction_warnings(width * 1e3)
         + scanout_warnings(scanout)
@@ -497,20 +497,14 @@ def phase_disagreement(phases: list[PhaseOffset]) -> list[str]:
     return out
 
 
-def gopro_lock_warnings(
-    gp_frames: FrameIds,
-    n_changes: int,
-    readout_ratio: float | None = None,
-    readings: sync_field.FieldReadings = sync_field.NO_FIELD,
-) -> list[str]:
-    """A warning when hardly any GoPro frame shows a blend: its frames are locked to the
-    display's refresh (e.g. 59.94 fps against 59.94 Hz), so every change falls at the same
-    phase of its frames and its brackets do not narrow. With a rolling shutter
-    (`readout_ratio`, see `sync_exposure.readout_ratio`) a blend in any band of rows counts,
-    the timing field's (`readings`) included."""
-    if gp_frames.thumbs is None or n_changes == 0:
+def gopro_lock_warnings(blended: int | None, n_changes: int) -> list[str]:
+    """A warning when hardly any of the GoPro's `n_changes` changes shows a blend
+    (`blended`, `BlendChanges.blended`: with a rolling shutter a blend in any band of rows
+    counts, the timing field's included; None: no thumbnails to tell): its frames are
+    locked to the display's refresh (e.g. 59.94 fps against 59.94 Hz), so every change
+    falls at the same phase of its frames and its brackets do not narrow."""
+    if blended is None or n_changes == 0:
         return []
-    blended = sync_exposure.blend_changes(gp_frames, readings, readout_ratio=readout_ratio).blended
     if blended >= max(MIN_BLENDS, GOPRO_LOCK_FRACTION * n_changes):
         return []
     return [

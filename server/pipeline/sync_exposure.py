@@ -374,9 +374,11 @@ def readout_ratio(frames: FrameIds, readings: FieldReadings = NO_FIELD) -> tuple
     when the frames show no such slope (a global shutter, or no blends at all)."""
     if frames.thumbs is None:
         return None
+    marker = _ratio(frames, readings.without_bands(), 1)
+    if not readings.bands:
+        return marker
     # the timing field's bands are cut in the order the rows are read: the marker's alone
     # (one step, no pulse end to mistake) tell that order when they show a slope
-    marker = _ratio(frames, readings.without_bands(), 1) if readings.bands else None
     signs = (1, -1) if marker is None else (1 if marker[0] > 0 else -1,)
     for sign in signs:
         got = _ratio(frames, readings, sign)

@@ -323,9 +323,9 @@ def _blocks(blend: bool) -> FrameIds:
 
 
 def test_warns_when_the_gopro_locks_to_the_display():
-    (warning,) = gopro_lock_warnings(_blocks(blend=False), 39)
+    (warning,) = gopro_lock_warnings(blend_changes(_blocks(blend=False)).blended, 39)
     assert "locked to the display's refresh" in warning
-    assert gopro_lock_warnings(_blocks(blend=True), 39) == []
+    assert gopro_lock_warnings(blend_changes(_blocks(blend=True)).blended, 39) == []
     measured = blend_changes(_blocks(blend=True))
     assert measured.blended == 39
     assert measured.field_changes == 0 and not measured.lo.field.any()  # no field in view
