@@ -50,7 +50,7 @@ MAX_UNCERTAINTY_MS = 8.0  # posterior sd of the aligned time beyond which the fi
 # a feasible region narrower than this means the brackets contradict one another: the
 # footage's timing is not what the aligner models (docs/benchmarks.md, "Alignment")
 MIN_FEASIBLE_WIDTH_MS = 0.05
-SCANOUT_WARN_S = 0.002  # a display scan-out longer than this gets a warning
+SCANOUT_MODEL_S = 0.001  # a display scan-out longer than this is modelled (`RowTiming.sigma`)
 MIN_BLENDS = 5  # blended GoPro changes needed to estimate its exposure
 GOPRO_LOCK_FRACTION = 0.05  # fewer blended changes than this: the GoPro locks to the display
 PHASE_WARN_Z = 3.0  # a phase this many sds off the mapping gets a warning
@@ -290,12 +290,17 @@ def align(
     pi_s = (pi_frames.times - ref_ns).astype(np.float64) * 1e-9
     pi = sync_fit.extract_changes(pi_s, pi_frames.ids, pi_exposure[:2])
     pi_field, scanout = 0, None
-    if pi_frames.thumbs is not None and pi_exposure[0] == pi_exposure[1]:
+    if pi_frames.thumbs is not None and pi_exposure[0] == pi_exposure[1] > 0:
         frames = replace(pi_frames, times=pi_s)
         readings = _readings(frames, use_field)
-        blends = sync_exposure.blend_changes(frames, readings, exposure_max_s=pi_exposure[1])
+        timing = display_timing(frames, readings, pi_exposure[0], pi_readout_s)
+        scanout = None if timing is None else timing.sigma * pi_exposure[0]
+        if scanout is None or abs(scanout) < SCANOUT_MODEL_S:
+            timing = None  # the display changes all at once, as the global model has it
+        blends = sync_exposure.blend_changes(
+            frames, readings, exposure_max_s=pi_exposure[1], timing=timing
+        )
         pi, pi_field = blends.at(pi_exposure[0]), blends.field_changes
-        scanout = display_scanout_s(frames, readings, pi_exposure[0], pi_readout_s)
     gp = sync_fit.extract_changes(gp_frames.times, gp_frames.ids, gp_exposure[:2])
     _require_phase(pi_frames, gp_frames, pi, gp)
     gp_readout, gp_blended, gp_field = None, None, 0
@@ -306,13 +311,13 @@ def align(
         readings = _readings(gp_frames, use_field)
         readings = readings if field_bands else readings.without_bands()
         ratio = sync_exposure.readout_ratio(gp_frames, readings) if rolling else None
-        rho = None if ratio is None else ratio[0]
+        timing, gp_exposure = _gopro_timing(gp_frames, readings, ratio, gp_exposure, scanout)
         blends = sync_exposure.blend_changes(
-            gp_frames, readings, exposure_max_s=gp_exposure[1], readout_ratio=rho
+            gp_frames, readings, exposure_max_s=gp_exposure[1], timing=timing
         )
-        gp, gp_exposure = _blend_brackets(pi, blends, gp_exposure, rho)
+        gp, gp_exposure = _blend_brackets(pi, blends, gp_exposure, timing)
         gp_blended, gp_field = blends.blended, blends.field_changes
-        gp_readout = _readout(ratio, gp_exposure[0]) if rolling else (0.0, "not looked for")
+        gp_readout = _readout(timing, ratio, gp_exposure[0]) if rolling else (0.0, "not looked for")
     matches, n_seen = _robust_matches(pi, gp)
     estimate_scale = _spans_drift(matches)
     try:
@@ -335,7 +340,6 @@ def align(
         + gopro_lock_warnings(gp_blended, len(gp))
         + phase_disagreement(phases)
         + contradiction_warnings(width * 1e3)
-        + scanout_warnings(scanout)
     )
     return _result(
         ref_ns,
@@ -355,14 +359,46 @@ def align(
     )
 
 
-def _readout(ratio: tuple[float, int] | None, exposure_s: float) -> tuple[float, str]:
+def _gopro_timing(
+    frames: FrameIds,
+    readings: sync_field.FieldReadings,
+    ratio: tuple[float, int] | None,
+    exposure: Exposure,
+    scanout_s: float | None,
+) -> tuple[sync_exposure.RowTiming | None, Exposure]:
+    """How the GoPro's rows see a change (None: all at once), and its exposure: on a
+    display that scans out (`scanout_s`, the sync camera's measure), the readout's and the
+    scan-out's terms are fitted apart, and an unknown exposure is the scan-out over its
+    term; otherwise the rows' slope alone (`ratio`) is the readout's."""
+    plain = None if ratio is None else sync_exposure.RowTiming(ratio[0])
+    if scanout_s is None or abs(scanout_s) < SCANOUT_MODEL_S:
+        return plain, exposure
+    known = exposure[0] == exposure[1] > 0
+    order = plain.sign if plain else sync_exposure.slope_order(frames, readings)
+    timing = None if not order else sync_exposure.row_timing(
+        frames, readings, order, sigma=scanout_s / exposure[0] if known else None
+    )  # fmt: skip
+    if timing is None or known:
+        return timing or plain, exposure
+    e = scanout_s / timing.sigma if timing.sigma else -1.0
+    if not 0 < e <= exposure[1]:
+        return plain, exposure  # the bands do not show the scan-out: as without it
+    return timing, (e, e, f"estimated from the display's {scanout_s * 1e3:.1f} ms scan-out "
+                          "as the GoPro's rows saw it")  # fmt: skip
+
+
+def _readout(
+    timing: sync_exposure.RowTiming | None, ratio: tuple[float, int] | None, exposure_s: float
+) -> tuple[float, str]:
     """The GoPro's readout for its summary: rho times its exposure, or none seen."""
-    if ratio is None:
+    if timing is None:
         return 0.0, "none seen: no blend fraction that changes with the row"
-    rho, n = ratio
-    return rho * exposure_s, (
-        f"estimated: {rho:.2f} exposures, from the row slope of the blends in {n} frames"
-    )
+    if timing.sigma:
+        how = "from the blends' slopes over the rows and the screen's height, the display's "
+        how += "scan-out apart"
+    else:
+        how = f"from the row slope of the blends in {ratio[1] if ratio else 0} frames"
+    return timing.rho * exposure_s, f"estimated: {timing.rho:.2f} exposures, {how}"
 
 
 def _readings(frames: FrameIds, use_field: bool) -> sync_field.FieldReadings:
@@ -374,18 +410,18 @@ def _blend_brackets(
     pi: Changes,
     blends: sync_exposure.BlendChanges,
     exposure: Exposure,
-    readout_ratio: float | None = None,
+    timing: sync_exposure.RowTiming | None = None,
 ) -> tuple[Changes, Exposure]:
     """The GoPro's changes bracketed by its blends (see `sync_exposure`), at its exposure,
     or, when that is unknown, at the exposure the blends say. With a rolling shutter
-    (`readout_ratio` R / e), the readout prior (READOUT_PRIOR_S) joins the blends' fit
+    (`timing`, rho = R / e), the readout prior (READOUT_PRIOR_S) joins the blends' fit
     as e = R / rho: it decides where the blends alone cannot (a GoPro locked to the display)."""
     if exposure[0] == exposure[1]:
         return blends.at(exposure[0]), exposure
     longest_s = exposure[1]
     prior = None
-    if readout_ratio is not None:
-        rho = abs(readout_ratio)
+    if timing is not None:
+        rho = abs(timing.rho)
         prior = (min(READOUT_PRIOR_S / rho, longest_s), READOUT_PRIOR_SD_S / rho)
     if blends.blended < MIN_BLENDS and prior is None:
         e = longest_s / 2  # the exposure cannot be told from the offset: take the middle
@@ -434,33 +470,18 @@ def phase_offsets(m: Matches, mapping: sync_fit.Mapping) -> list[PhaseOffset]:
     return out
 
 
-def display_scanout_s(
+def display_timing(
     frames: FrameIds, readings: sync_field.FieldReadings, exposure_s: float, readout_s: float
-) -> float | None:
-    """The display's scan-out S (s, top row of the screen to its bottom row), from the slope
-    rho of the sync camera's blends over its rows (`sync_exposure.readout_ratio`): a row at
-    screen height y changes S y late, so rho = (readout - S dy/dv) / exposure, dy/dv being
-    the screen's height over the image's (8 / 6 of the marker's, its corners say). None when
-    its blends show no slope."""
+) -> sync_exposure.RowTiming | None:
+    """How the sync camera's rows see a change (its readout over its exposure, known, and
+    the display's scan-out over it, fitted: `sync_exposure.row_timing`), or None when its
+    blends show no slope over its rows (a global shutter on a display that changes at once).
+    The scan-out S (top of the canvas to its bottom) is `sigma * exposure_s`."""
     ratio = sync_exposure.readout_ratio(frames, readings)
-    if ratio is None or not frames.corners or frames.thumbs is None:
+    if ratio is None or not frames.corners:
         return None
-    height = next(iter(frames.thumbs.values())).shape[0]
-    c = np.array(list(frames.corners.values()))  # (frames, 4, 2): the marker's square
-    marker_rows = float(np.median(((c[:, 3, 1] - c[:, 0, 1]) + (c[:, 2, 1] - c[:, 1, 1])) / 2))
-    dy_dv = (6 / 8) * height / marker_rows
-    return (readout_s - ratio[0] * exposure_s) / dy_dv
-
-
-def scanout_warnings(scanout_s: float | None) -> list[str]:
-    """A warning when the sync camera saw the display update its rows over a while."""
-    if scanout_s is None or abs(scanout_s) < SCANOUT_WARN_S:
-        return []
-    return [
-        f"the display updated its rows over {scanout_s * 1e3:.1f} ms (its scan-out, seen in "
-        "the sync camera's blends): the aligner does not model it and can be off by several "
-        "ms (docs/benchmarks.md, Alignment)"
-    ]
+    order = 1 if ratio[0] > 0 else -1
+    return sync_exposure.row_timing(frames, readings, order, rho=readout_s / exposure_s)
 
 
 def contradiction_warnings(feasible_width_ms: float) -> list[str]:

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from scipy import sparse
@@ -136,15 +137,16 @@ def blend_changes(
     readings: FieldReadings = NO_FIELD,
     exposure_max_s: float = np.inf,
     pulse_s: float = PULSE_S,
-    readout_ratio: float | None = None,
+    timing: RowTiming | None = None,
 ) -> BlendChanges:
     """Exposure-linear brackets of every id change (the changes `extract_changes` takes).
 
     `readings`: the timing field's fractions by frame (none: the marker's blends alone);
     they are used only while the exposure cannot exceed the pulse (`exposure_max_s`).
-    `readout_ratio`: the camera's rolling-shutter readout over its exposure (R / e, see
-    `readout_ratio`); with it, each frame's marker is read as bands of rows, each with its
-    own exposure window (the timing field's rows are then left out). None: a global shutter.
+    `timing`: a rolling shutter's readout (and a display's scan-out) over the exposure (see
+    `RowTiming`); with it, each frame's marker is read as bands of rows, each with its own
+    exposure window (the timing field's rows are then left out). None: a global shutter
+    on a display that changes all at once.
     """
     if frames.thumbs is None:
         raise ValueError("blend brackets need the frames' thumbnails")
@@ -159,8 +161,8 @@ def blend_changes(
     points: list[tuple[int, float, float, bool]] = []
     olds, news, blended, with_field = [], [], 0, 0
     for p, q, ref_o, ref_n in _straddles(frames):
-        if readout_ratio is not None:  # a rolling shutter: each band of rows on its own
-            got = _rolling_rows(frames, readings, (p, q, ref_o, ref_n), readout_ratio)
+        if timing is not None:  # a rolling shutter: each band of rows on its own
+            got = _rolling_rows(frames, readings, (p, q, ref_o, ref_n), timing)
             if got is None:
                 continue
             i = len(olds)
@@ -228,6 +230,15 @@ def blend_changes(
 # field, black until the change and white for one refresh after it, is read band by band
 # beside the marker: it spans the screen's height, so its bands see a change at rows
 # the marker's changing modules (4 of the screen's 8 modules) do not reach.
+#
+# A display that scans out (an LCD or OLED updates its rows top to bottom over S) shows
+# the change at screen height y (0 at the canvas's top, 1 at its bottom) S (y - Y_REF)
+# after c, c being the time at the canvas's middle: a pixel of row v that looks at height
+# y shows clip(1 + rho v - sigma (y - Y_REF) - u, 0, 1), sigma = S / e (`RowTiming`).
+# Each band carries the screen heights its rows look at (through the frame's marker
+# corners); a turned screen puts the marker's and the field's pixels of one row at
+# different heights, which tells sigma from rho. The sync camera (its exposure and
+# readout known) measures S; the GoPro's exposure is then S / sigma.
 
 BAND_ROWS = 3  # thumbnail rows per band (1/40 of a 4:3 thumbnail's height)
 BAND_MIN_PX = 12  # changed pixels a band needs to be read
@@ -239,26 +250,60 @@ MIN_SLOPE_FRAMES = 5  # frames with a slope needed to estimate rho
 RATIO_MIN = 0.25  # |rho| below this (or within 4 standard errors of 0): a global shutter
 U_STEP = 0.004  # grid of u (in exposures) the bands' chi^2 is evaluated on
 BAND_POINT_SD = 0.02  # error of a change placed by its bands, in exposures (measured: 0.005)
+Y_REF = 0.5  # the screen height a change's time is given at: the canvas's middle
+SCALE_GRID = np.linspace(0.8, 1.25, 46)  # factors a slope fit is refined over (see `_ratio`)
 
 
 @dataclass(frozen=True)
 class Bands:
     """One frame's bands of changed pixels: rows [v0, v1) (fractions of the height about
-    the middle, -1/2 .. 1/2) and the fraction of the new marker each shows."""
+    the middle, -1/2 .. 1/2), the fraction of the new marker each shows and, per band and
+    row, the screen height its pixels look at (None: all at Y_REF, no corners to tell)."""
 
     v0: np.ndarray
     v1: np.ndarray
     a: np.ndarray
+    y: np.ndarray | None = None  # (bands, BAND_ROWS)
 
     @property
     def v(self) -> np.ndarray:
         return (self.v0 + self.v1) / 2
 
+    @property
+    def heights(self) -> np.ndarray:
+        return np.full((len(self.a), BAND_ROWS), Y_REF) if self.y is None else self.y
+
     def blended(self) -> np.ndarray:
         return (self.a >= PURE) & (self.a <= 1 - PURE)
 
+    def take(self, k: np.ndarray) -> Bands:
+        return Bands(self.v0[k], self.v1[k], self.a[k], None if self.y is None else self.y[k])
+
     def plus(self, other: Bands) -> Bands:
-        return Bands(np.r_[self.v0, other.v0], np.r_[self.v1, other.v1], np.r_[self.a, other.a])
+        y = None if self.y is None and other.y is None else np.r_[self.heights, other.heights]
+        return Bands(np.r_[self.v0, other.v0], np.r_[self.v1, other.v1], np.r_[self.a, other.a], y)
+
+
+class RowTiming(NamedTuple):
+    """When each band's rows see a change, in exposures (the section's model)."""
+
+    rho: float  # the camera's readout over its exposure, R / e
+    sigma: float = 0.0  # the display's scan-out over the camera's exposure, S / e
+    order: int = 0  # 1: the rows see a change top first, -1: bottom first; 0: as rho says
+
+    @property
+    def sign(self) -> int:
+        return self.order or (1 if self.rho > 0 else -1)
+
+    def lateness(self, b: Bands) -> np.ndarray:
+        """(bands, BAND_ROWS): how late each row's window opens against the middle row's,
+        less how late the change reaches the screen height it looks at."""
+        sub = (np.arange(BAND_ROWS) + 0.5) / BAND_ROWS
+        v = b.v0[:, None] + (b.v1 - b.v0)[:, None] * sub[None, :]
+        return self.rho * v - self.sigma * (b.heights - Y_REF)
+
+    def scaled(self, k: float, rho: bool = True, sigma: bool = True) -> RowTiming:
+        return RowTiming(self.rho * (k if rho else 1), self.sigma * (k if sigma else 1), self.order)
 
 
 def _band_fractions(
@@ -268,10 +313,10 @@ def _band_fractions(
     readout_sign: int = 1,
 ) -> dict[int, Bands]:
     """Bands of every frame p..q of one change: the marker's (the field's pixels left out)
-    and the timing field's (`_field_bands`; `readout_sign` -1: the rows are read bottom
-    up), every frame read through the old pure frame's ramp: the ramp does not change
-    within a change, and a frame whose rows show two markers can be detected with wrong
-    corners, so its own ramp reading is not to be trusted."""
+    and the timing field's (`_field_bands`; `readout_sign` -1: the rows see a change
+    bottom first), every frame read through the old pure frame's ramp and corners: they
+    do not change within a change, and a frame whose rows show two markers can be
+    detected with wrong corners, so its own ramp reading is not to be trusted."""
     p, q, ref_o, ref_n = change
     th = frames.thumbs
     assert th is not None
@@ -287,39 +332,61 @@ def _band_fractions(
     if not d.size or not np.any(d):
         return {}
     changed = np.abs(d) >= CHANGED * np.abs(d).max()
-    band = (np.flatnonzero(keep) // shape[1])[changed] // BAND_ROWS
+    px = np.flatnonzero(keep)[changed]
+    band = (px // shape[1]) // BAND_ROWS
     n_bands = -(-shape[0] // BAND_ROWS)
     count = np.bincount(band, minlength=n_bands)
     dd = np.bincount(band, d[changed] ** 2, minlength=n_bands)
     ok = (count >= BAND_MIN_PX) & (dd > 0)
     v0, v1 = _band_rows(np.flatnonzero(ok), shape[0])
+    y = _row_heights(readings, ref_o, shape, px, d[changed] ** 2, np.flatnonzero(ok))
     field = _field_bands(readings, th, ref_o)
     out = {}
     for j in range(p, q + 1):
         x = pixels(j)
         num = np.bincount(band, (x - old)[changed] * d[changed], minlength=n_bands)
-        out[j] = Bands(v0, v1, np.clip(num[ok] / dd[ok], 0, 1))
+        out[j] = Bands(v0, v1, np.clip(num[ok] / dd[ok], 0, 1), y)
         if field is not None:
             out[j] = out[j].plus(_until_white(field(th[j]), readout_sign, later=j > p))
     return out
 
 
+def _row_heights(
+    readings: FieldReadings,
+    ref: int,
+    shape: tuple[int, int],
+    px: np.ndarray,
+    weight: np.ndarray,
+    bands: np.ndarray,
+) -> np.ndarray | None:
+    """(bands, BAND_ROWS): the weighted mean screen height of pixels `px` (flat indices of
+    frame `ref`'s thumbnail) in each row of each band (a row without any: the band's
+    mean), or None without the frame's corners."""
+    heights = readings.screen_heights(ref, shape)
+    if heights is None:
+        return None
+    rows = px // shape[1]
+    w = np.bincount(rows, weight, minlength=shape[0])
+    wy = np.bincount(rows, weight * heights.ravel()[px], minlength=shape[0])
+    r = bands[:, None] * BAND_ROWS + np.arange(BAND_ROWS)[None, :]
+    inside = r < shape[0]
+    r = np.minimum(r, shape[0] - 1)
+    w_r, wy_r = np.where(inside, w[r], 0), np.where(inside, wy[r], 0)
+    mean = wy_r.sum(1) / np.maximum(w_r.sum(1), 1e-12)
+    return np.where(w_r > 0, wy_r / np.maximum(w_r, 1e-12), mean[:, None])
+
+
 def _until_white(b: Bands, readout_sign: int, later: bool) -> Bands:
-    """The field's bands that show its start alone: in the order the rows are read, those
-    up to the first fully white one (the rows after it may show the pulse's end, one
+    """The field's bands that show its start alone: in the order the rows see a change,
+    those up to the first fully white one (the rows after it may show the pulse's end, one
     refresh later). Without a white band the last frame with the old marker shows the
     start alone (black, then rising); a `later` frame may show the pulse's end in every
     row (falling, then black: a refresh is 7 ms at 144 Hz), so none of its bands is kept."""
     order = np.argsort(readout_sign * b.v, kind="stable")
     white = np.flatnonzero(b.a[order] >= 1 - PURE)
     if not len(white):
-        return _no_bands() if later else b
-    keep = order[: white[0] + 1]
-    return Bands(b.v0[keep], b.v1[keep], b.a[keep])
-
-
-def _no_bands() -> Bands:
-    return Bands(np.zeros(0), np.zeros(0), np.zeros(0))
+        return b.take(np.zeros(0, int)) if later else b
+    return b.take(order[: white[0] + 1])
 
 
 def _band_rows(k: np.ndarray, height: int) -> tuple[np.ndarray, np.ndarray]:
@@ -354,8 +421,10 @@ def _field_bands(
     ok = (count >= BAND_MIN_PX) & (light(thumbs[ref]) < PURE)
     if not ok.any():
         return None
-    v0, v1 = _band_rows(np.flatnonzero(ok), shape[0])
-    return lambda thumb: Bands(v0, v1, np.clip(light(thumb)[ok], 0, 1))
+    k = np.flatnonzero(ok)
+    v0, v1 = _band_rows(k, shape[0])
+    y = _row_heights(readings, ref, shape, idx, np.ones(len(idx)), k)
+    return lambda thumb: Bands(v0, v1, np.clip(light(thumb)[ok], 0, 1), y)
 
 
 def _slope(b: Bands) -> float | None:
@@ -371,7 +440,8 @@ def _slope(b: Bands) -> float | None:
 def readout_ratio(frames: FrameIds, readings: FieldReadings = NO_FIELD) -> tuple[float, int] | None:
     """(rho = R / e, frames it was measured in) from the slope of the blend fraction over the
     rows of every frame that shows a change inside the exposure of several bands, or None
-    when the frames show no such slope (a global shutter, or no blends at all)."""
+    when the frames show no such slope (a global shutter, or no blends at all). With a
+    display's scan-out the slope is rho - sigma dy/dv (`row_timing` tells them apart)."""
     if frames.thumbs is None:
         return None
     marker = _ratio(frames, readings.without_bands(), 1)
@@ -387,15 +457,17 @@ def readout_ratio(frames: FrameIds, readings: FieldReadings = NO_FIELD) -> tuple
     return marker
 
 
+def _sloped(frames: FrameIds, readings: FieldReadings, sign: int) -> list[Bands]:
+    """The bands of every frame around a change that show a slope (MIN_SLOPE_BANDS blended)."""
+    return [b for change in _straddles(frames)
+            for b in _band_fractions(frames, readings, change, sign).values()
+            if b.blended().sum() >= MIN_SLOPE_BANDS]  # fmt: skip
+
+
 def _ratio(frames: FrameIds, readings: FieldReadings, sign: int) -> tuple[float, int] | None:
     """`readout_ratio` with the rows taken as read in the order `sign` says."""
-    slopes, sloped = [], []
-    for change in _straddles(frames):
-        for b in _band_fractions(frames, readings, change, sign).values():
-            k = _slope(b)
-            if k is not None:
-                slopes.append(k)
-                sloped.append(b)
+    sloped = _sloped(frames, readings, sign)
+    slopes = [k for k in map(_slope, sloped) if k is not None]
     if len(slopes) < MIN_SLOPE_FRAMES:
         return None
     x = np.asarray(slopes)
@@ -406,37 +478,100 @@ def _ratio(frames: FrameIds, readings: FieldReadings, sign: int) -> tuple[float,
     # the slopes of the blended bands alone lean towards 0 (bands near a pure end are
     # left out when noise takes them past it): the rho that fits every band of those
     # frames best, each frame at its own change time, is the estimate
-    grid = rho * np.linspace(0.8, 1.25, 46)
-    cost = [sum(_chi2(b, r).min() for b in sloped) for r in grid]
-    return float(grid[int(np.argmin(cost))]), len(x)
+    return _refined(sloped, RowTiming(rho)).rho, len(x)
 
 
-def _band_model(b: Bands, rho: float, u: np.ndarray) -> np.ndarray:
+def _refined(
+    sloped: list[Bands], timing: RowTiming, rho: bool = True, sigma: bool = True
+) -> RowTiming:
+    """`timing` with its free terms scaled by the SCALE_GRID factor that fits every band of
+    `sloped` best, each frame at its own change time."""
+    grid = [timing.scaled(k, rho, sigma) for k in SCALE_GRID]
+    cost = [sum(_chi2(b, t).min() for b in sloped) for t in grid]
+    return grid[int(np.argmin(cost))]
+
+
+def row_timing(
+    frames: FrameIds,
+    readings: FieldReadings,
+    order: int,
+    rho: float | None = None,
+    sigma: float | None = None,
+) -> RowTiming | None:
+    """The (rho, sigma) that fit the bands of the frames around each change (the rows
+    seeing a change in `order`, `slope_order`), the one given held (`rho`: a camera whose
+    readout and exposure are known; `sigma`: the scan-out over a known exposure), both
+    free when neither is: least squares over every sloped frame's blended bands with one
+    intercept per frame (the change's own u), then refined as `_ratio` refines rho, then
+    each free term on its own. None: too few sloped frames."""
+    sloped = _sloped(frames, readings, order)
+    if len(sloped) < MIN_SLOPE_FRAMES:
+        return None
+    start = RowTiming(rho or 0.0, sigma or 0.0, order)
+    return _fit_timing(sloped, start, rho is None, sigma is None)
+
+
+def slope_order(frames: FrameIds, readings: FieldReadings) -> int:
+    """The order the rows see a change in (1: top first, -1: bottom first), from the sign
+    of the marker's median slope over the rows (its bands show one step, no pulse end to
+    mistake), however spread the slopes are; 0: too few frames show one."""
+    if frames.thumbs is None:
+        return 0
+    slopes = [k for k in map(_slope, _sloped(frames, readings.without_bands(), 1)) if k]
+    if len(slopes) < MIN_SLOPE_FRAMES:
+        return 0
+    return 1 if np.median(slopes) > 0 else -1
+
+
+def _fit_timing(sloped: list[Bands], start: RowTiming, rho: bool, sigma: bool) -> RowTiming:
+    """`row_timing` of `sloped` with the terms `rho`, `sigma` free, the others `start`'s."""
+    x, a = [], []
+    for b in sloped:  # a = 1 - u + rho v - sigma (y - Y_REF), about each frame's means
+        sel = b.blended()
+        v, y = b.v[sel], b.heights[sel].mean(axis=1)
+        x.append(np.column_stack([v - v.mean(), y.mean() - y]))
+        a.append(b.a[sel] - b.a[sel].mean())
+    xs, rhs = np.concatenate(x), np.concatenate(a)
+    free = np.array([rho, sigma])
+    params = np.array([start.rho, start.sigma])
+    rhs = rhs - xs[:, ~free] @ params[~free]
+    params[free] = np.linalg.lstsq(xs[:, free], rhs, rcond=None)[0]
+    timing = _refined(sloped, RowTiming(float(params[0]), float(params[1]), start.order), rho,
+                      sigma)  # fmt: skip
+    if rho and sigma:  # the joint scale, then each term on its own
+        timing = _refined(sloped, _refined(sloped, timing, sigma=False), rho=False)
+    return timing
+
+
+def _band_model(b: Bands, timing: RowTiming, u: np.ndarray) -> np.ndarray:
     """Fraction of the new marker each band shows (bands x u) for a change at u."""
-    sub = (np.arange(BAND_ROWS) + 0.5) / BAND_ROWS
-    v = b.v0[:, None] + (b.v1 - b.v0)[:, None] * sub[None, :]  # the band's rows
-    return np.clip(1 + rho * v[:, :, None] - u[None, None, :], 0, 1).mean(axis=1)
+    late = timing.lateness(b)
+    return np.clip(1 + late[:, :, None] - u[None, None, :], 0, 1).mean(axis=1)
 
 
-def _u_grid(b: Bands, rho: float) -> np.ndarray:
+def _u_grid(b: Bands, timing: RowTiming) -> np.ndarray:
     """Change times u (exposures after the middle row's start) from before the first band's
     window to after the last one's."""
-    ends = (float(np.min(rho * b.v0)) - 0.5, 1 + float(np.max(rho * b.v1)) + 0.5)
+    scan = timing.sigma * (b.heights - Y_REF)
+    ends = (
+        float(np.min(timing.rho * b.v0 - scan.max(axis=1, initial=-np.inf))) - 0.5,
+        1 + float(np.max(timing.rho * b.v1 - scan.min(axis=1, initial=np.inf))) + 0.5,
+    )
     return np.arange(ends[0], ends[1] + U_STEP, U_STEP)
 
 
-def _chi2(b: Bands, rho: float) -> np.ndarray:
+def _chi2(b: Bands, timing: RowTiming) -> np.ndarray:
     """chi^2 of the bands' fractions against a change at each u of `_u_grid`."""
-    model = _band_model(b, rho, _u_grid(b, rho))
+    model = _band_model(b, timing, _u_grid(b, timing))
     return np.sum(((b.a[:, None] - model) / BAND_SD) ** 2, axis=0)
 
 
-def frame_interval(b: Bands, rho: float) -> tuple[float, float, float | None]:
+def frame_interval(b: Bands, timing: RowTiming) -> tuple[float, float, float | None]:
     """(u_lo, u_hi, u_best) of one frame: where its bands put the change, in exposures
     after the middle row's start (u_lo -inf / u_hi inf: unbounded on that side; u_best
     only when some band shows a blend)."""
-    u = _u_grid(b, rho)
-    chi2 = _chi2(b, rho)
+    u = _u_grid(b, timing)
+    chi2 = _chi2(b, timing)
     best = int(np.argmin(chi2))
     inside = np.flatnonzero(chi2 <= chi2[best] + BAND_DCHI2)
     lo = -np.inf if inside[0] == 0 else float(u[inside[0]])
@@ -449,7 +584,7 @@ def _rolling_rows(
     frames: FrameIds,
     readings: FieldReadings,
     change: tuple[int, int, int, int],
-    rho: float,
+    timing: RowTiming,
 ) -> tuple[list, list, list] | None:
     """(lower rows, upper rows, points) of one change as (frame, u) pairs (points: the frames
     whose bands show a blend), or None
@@ -459,10 +594,10 @@ def _rolling_rows(
     if ref_o == p or ref_n == q:
         return None
     lo, hi, pts = [], [], []
-    for j, b in _band_fractions(frames, readings, change, 1 if rho > 0 else -1).items():
+    for j, b in _band_fractions(frames, readings, change, timing.sign).items():
         if not len(b.a):
             continue
-        u_lo, u_hi, u_best = frame_interval(b, rho)
+        u_lo, u_hi, u_best = frame_interval(b, timing)
         if np.isfinite(u_lo):
             lo.append((j, u_lo))
         if np.isfinite(u_hi):

@@ -84,6 +84,18 @@ class FieldReadings:
         cv2.fillConvexPoly(mask, np.round(poly).astype(np.int32), 1)
         return mask.astype(bool)
 
+    def screen_heights(self, j: int, shape: tuple[int, int]) -> np.ndarray | None:
+        """Per pixel of frame j's thumbnail, the height on the screen's canvas it looks at
+        (0 at the canvas's top, 1 at its bottom: what a display's scan-out delays by), or
+        None without the frame's corners."""
+        c = self.corners.get(j)
+        if c is None:
+            return None
+        to_modules = np.linalg.inv(cv2.getPerspectiveTransform(_SQUARE, c.astype(np.float32)))
+        ys, xs = np.mgrid[0 : shape[0], 0 : shape[1]].astype(np.float32)
+        pts = cv2.perspectiveTransform(np.stack([xs, ys], -1).reshape(1, -1, 2), to_modules)
+        return ((pts[0, :, 1] - SCREEN_ORIGIN[1]) / SCREEN_MODULES[1]).reshape(shape)
+
     def linearize(self, j: int, image: np.ndarray) -> np.ndarray:
         """`image` (frame j's thumbnail) in light, through frame j's ramp (as is without one)."""
         img = image.astype(np.float32)
