@@ -54,12 +54,14 @@ class Mode(NamedTuple):
     use_field: bool  # the timing field's whole-field rows
     rolling: bool  # a rolling shutter read band by band
     field_bands: bool = True  # the timing field's rows among those bands
+    scanout: bool = True  # a display's scan-out modelled
 
     @property
     def name(self) -> str:
         if not self.rolling:
             return "global-shutter model"
         name = "row bands" if self.field_bands else "row bands, marker only"
+        name += "" if self.scanout else ", scan-out not modelled"
         return name + (" + timing field" if self.use_field else "")
 
 
@@ -402,6 +404,7 @@ def main(argv: list[str] | None = None) -> None:
     if not args.skip_accuracy and args.hard_seeds:
         modes = (Mode(False, False), DEFAULT, Mode(False, True, field_bands=False))
         modes += (Mode(True, True),) if args.field else ()
+        modes += (Mode(False, True, scanout=False),) if args.scanout_ms else ()
         hard_table(args.hard_seeds, args.dither_fps, args.readout_ms * 1e-3, modes,
                    args.display_hz, args.gopro_fps, args.first_seed,
                    None if args.scanout_ms is None else args.scanout_ms * 1e-3,

@@ -161,9 +161,9 @@ class SyncResult(SyncFit):
     residuals: list[SyncResidual]
     display_scanout_s: float | None = Field(
         default=None,
-        description="how long the display took to update its rows top to bottom, from the "
-        "slope of the sync camera's blends over its rows (None: no slope seen); the aligner "
-        "does not model it",
+        description="how long the display took to update its rows, the canvas's top to its "
+        "bottom, from the sync camera's blends over its rows (None: no slope seen); above "
+        "SCANOUT_MODEL_S both cameras' rows are read with it",
     )
     sync_camera: CameraSummary
     gopro: CameraSummary
@@ -226,10 +226,14 @@ def _summary(
 
 
 def run_sync(
-    session_dir: Path, use_field: bool = False, rolling: bool = True, field_bands: bool = True
+    session_dir: Path,
+    use_field: bool = False,
+    rolling: bool = True,
+    field_bands: bool = True,
+    scanout: bool = True,
 ) -> SyncResult:
     """Detect, match and fit; write `derived/sync.json`. Raises SyncError to refuse
-    (`use_field`, `rolling`, `field_bands`: as `align`'s)."""
+    (`use_field`, `rolling`, `field_bands`, `scanout`: as `align`'s)."""
     raw = Path(session_dir) / "raw"
     manifest = read_manifest(raw)
     pi_exposure = sync_exposure_s(manifest)
@@ -251,7 +255,7 @@ def run_sync(
     end_s = chapters[-1].start_s + chapters[-1].duration_s
     result = align(
         pi_frames, gp_frames, pi_exposure, gp_exposure, end_s, use_field, rolling, field_bands,
-        pi_readout_s=(stream.readout_us or 0) * 1e-6,
+        scanout, pi_readout_s=(stream.readout_us or 0) * 1e-6,
     )  # fmt: skip
     result.gopro_files = [p.name for p in paths]
     save_model(work / SYNC_JSON, result)
@@ -272,6 +276,7 @@ def align(
     use_field: bool = False,
     rolling: bool = True,
     field_bands: bool = True,
+    scanout: bool = True,
     pi_readout_s: float = 0.0,
 ) -> SyncResult:
     """The mapping from per-frame ids of both cameras (pure; raises SyncError).
@@ -282,28 +287,30 @@ def align(
     docs/benchmarks.md, "Alignment"). With `rolling`, a GoPro whose blends change with the
     row (a rolling shutter) is read band by band at the readout they show, the timing
     field's rows among the bands unless `field_bands` is False; without `rolling`, as a
-    global shutter (the aligner before it, kept measurable). `pi_readout_s`: the sync
-    camera's own rolling-shutter readout, for telling the display's scan-out from it.
+    global shutter (the aligner before it, kept measurable). A display that updates its
+    rows over a while (its scan-out, which the sync camera measures) is modelled in both
+    cameras' bands unless `scanout` is False. `pi_readout_s`: the sync camera's own
+    rolling-shutter readout, for telling the display's scan-out from it.
     """
     pi_frames = distrust_bad_timestamps(pi_frames)
     ref_ns = int(pi_frames.times[0])
     pi_s = (pi_frames.times - ref_ns).astype(np.float64) * 1e-9
     pi = sync_fit.extract_changes(pi_s, pi_frames.ids, pi_exposure[:2])
-    pi_field, scanout = 0, None
+    pi_field, scanout_s = 0, None
     if pi_frames.thumbs is not None and pi_exposure[0] == pi_exposure[1] > 0:
         frames = replace(pi_frames, times=pi_s)
         readings = _readings(frames, use_field)
-        timing = display_timing(frames, readings, pi_exposure[0], pi_readout_s)
-        scanout = None if timing is None else timing.sigma * pi_exposure[0]
-        if scanout is None or abs(scanout) < SCANOUT_MODEL_S:
-            timing = None  # the display changes all at once, as the global model has it
+        pi_timing = display_timing(frames, readings, pi_exposure[0], pi_readout_s)
+        scanout_s = None if pi_timing is None else pi_timing.sigma * pi_exposure[0]
+        if not scanout or scanout_s is None or abs(scanout_s) < SCANOUT_MODEL_S:
+            pi_timing = None  # the display changes all at once, as the global model has it
         blends = sync_exposure.blend_changes(
-            frames, readings, exposure_max_s=pi_exposure[1], timing=timing
+            frames, readings, exposure_max_s=pi_exposure[1], timing=pi_timing
         )
         pi, pi_field = blends.at(pi_exposure[0]), blends.field_changes
     gp = sync_fit.extract_changes(gp_frames.times, gp_frames.ids, gp_exposure[:2])
     _require_phase(pi_frames, gp_frames, pi, gp)
-    gp_readout, gp_blended, gp_field = None, None, 0
+    gp_readout, gp_blended, gp_field, timing = None, None, 0, None
     if gp_frames.thumbs is not None:
         if gp_exposure[0] != gp_exposure[1] and len(gp_frames.times) > 2:
             period = float(np.median(np.diff(gp_frames.times)))  # the clip may have gaps
@@ -311,7 +318,11 @@ def align(
         readings = _readings(gp_frames, use_field)
         readings = readings if field_bands else readings.without_bands()
         ratio = sync_exposure.readout_ratio(gp_frames, readings) if rolling else None
-        timing, gp_exposure = _gopro_timing(gp_frames, readings, ratio, gp_exposure, scanout)
+        timing, gp_exposure = (
+            _gopro_timing(gp_frames, readings, ratio, gp_exposure, scanout_s if scanout else None)
+            if rolling
+            else (None, gp_exposure)
+        )
         blends = sync_exposure.blend_changes(
             gp_frames, readings, exposure_max_s=gp_exposure[1], timing=timing
         )
@@ -340,6 +351,7 @@ def align(
         + gopro_lock_warnings(gp_blended, len(gp))
         + phase_disagreement(phases)
         + contradiction_warnings(width * 1e3)
+        + scanout_warnings(scanout_s, timing)
     )
     return _result(
         ref_ns,
@@ -350,7 +362,7 @@ def align(
         uncertainty_ms=sd_ms,
         n_seen_both=n_seen,
         warnings=warnings,
-        display_scanout_s=scanout,
+        display_scanout_s=scanout_s,
         phases=phases,
         phase_spread_ms=max(p.offset_ms for p in phases) - min(p.offset_ms for p in phases),
         drift_unknown_error_ms=None if estimate_scale else _drift_unknown_ms(matches, t_end),
@@ -482,6 +494,23 @@ def display_timing(
         return None
     order = 1 if ratio[0] > 0 else -1
     return sync_exposure.row_timing(frames, readings, order, rho=readout_s / exposure_s)
+
+
+def scanout_warnings(
+    scanout_s: float | None, gopro_timing: sync_exposure.RowTiming | None
+) -> list[str]:
+    """A warning when the sync camera saw the display update its rows over a while and the
+    GoPro's rows were not read with it (too few of its frames show a slope over its rows)."""
+    if scanout_s is None or abs(scanout_s) < SCANOUT_MODEL_S:
+        return []
+    if gopro_timing is not None and gopro_timing.sigma:
+        return []
+    return [
+        f"the display updated its rows over {scanout_s * 1e3:.1f} ms (its scan-out, seen in "
+        "the sync camera's blends), but the GoPro's frames did not show it row by row: the "
+        "alignment does not model it there and can be off by several ms "
+        "(docs/benchmarks.md, Alignment)"
+    ]
 
 
 def contradiction_warnings(feasible_width_ms: float) -> list[str]:

@@ -8,7 +8,13 @@ import numpy as np
 import pytest
 
 from server.pipeline.sync import READOUT_PRIOR_S, read_sync, run_sync
-from server.pipeline.sync_detect import detect_gopro
+from server.pipeline.sync_detect import (
+    NO_ID,
+    detect_gopro,
+    detect_marker,
+    make_detector,
+    thumbnail,
+)
 from server.pipeline.sync_exposure import (
     PURE,
     Bands,
@@ -17,10 +23,10 @@ from server.pipeline.sync_exposure import (
     _until_white,
     readout_ratio,
 )
-from server.pipeline.sync_field import read_field
+from server.pipeline.sync_field import FieldReadings, read_field
 from server.pipeline.video import probe_chapters, session_gopro_files
 from shared.sync_markers import MarkerSchedule, SyncScreen
-from synth.gopro_session import ScreenView, SessionSpec, generate_session
+from synth.gopro_session import ScreenView, SessionSpec, _screen_heights, generate_session
 
 READOUT_S = 0.015  # the generator's GoPro (docs/benchmarks.md, "Alignment")
 EXPOSURE_S = 1 / 240
@@ -183,28 +189,53 @@ def test_a_scanned_out_screen_shows_a_change_lower_down_later():
     assert np.abs(seen[lower] - old[lower]).max() <= 2
 
 
-def test_a_displays_scan_out_is_not_modelled_and_sync_json_says_so(tmp_path):
+def test_the_screen_heights_a_thumbnail_looks_at_come_from_the_markers_corners():
+    """The canvas height each thumbnail pixel looks at, through the detected marker's
+    corners, is the generator's own (from its homography) to within a module's tenth."""
+    screen = SyncScreen(((0, MarkerSchedule.generate(2.0, 3)),))
+    view = ScreenView(screen, (640, 480), seed=5, noise=0.0)
+    gray = view.frame(300_000_000, 304_000_000)
+    marker, corners = detect_marker(make_detector(), gray)
+    assert marker != NO_ID
+    thumb = thumbnail(gray)
+    scale = thumb.shape[1] / gray.shape[1]
+    readings = FieldReadings({}, {}, {0: corners * scale})
+    heights = readings.screen_heights(0, thumb.shape)
+    truth = _screen_heights(view.homography, (640, 480))[::4, ::4]  # the thumbnail's pixels
+    on_screen = (truth > 0.02) & (truth < 0.98)
+    assert on_screen.sum() > 2000
+    # pixel centres: the thumbnail's pixel (i, j) covers the image's 4i..4i+3
+    assert np.abs(heights - truth)[on_screen].max() < 0.1 / 8 + 1.5 / 4 / (8 * 20)
+    assert readings.screen_heights(1, thumb.shape) is None  # no corners: no heights
+
+
+SCANNED = replace(LOCKED, display_hz=59.97, drift_ppm=-30.0, gopro_delay_s=1.5)
+
+
+def test_a_displays_scan_out_is_measured_and_modelled(tmp_path):
     """A display that updates its rows top to bottom over 16 ms (an LCD at 60 Hz) changes
-    the marker at each screen height at its own time, which the aligner does not model: the
-    brackets contradict one another, the posterior sd collapses, and sync.json warns, and
-    says the scan-out the sync camera's blends show. The same session on a display without
-    scan-out gets neither warning."""
-    spec = SessionSpec(
-        seed=41, duration_s=20.0, phase_s=6.0, drift_ppm=-30.0, pi_exposure_us=10_000,
-        display_hz=59.97, display_jitter_s=0.0015, gopro_shutter_tagged=False,
-        pi_sync_fps=29.5, dense_only_in_phases=True, tactile=False, gopro_readout_s=READOUT_S,
-    )  # fmt: skip
-    plain = generate_session(tmp_path / "plain", spec)
+    the marker at each screen height at its own time. The sync camera (a global shutter,
+    its exposure known) measures that scan-out from its blends; both cameras' bands are
+    then read with it, the GoPro's exposure is the scan-out over what its rows show, and
+    the session aligns within half a millisecond (measured: 0.02 ms, 2.0 ms without). Not modelled, the brackets contradict one
+    another, the posterior sd collapses and sync.json says so. The same session on a
+    display without scan-out shows none and gets neither warning."""
+    plain = generate_session(tmp_path / "plain", SCANNED)
     result = run_sync(plain.session_dir)
-    assert result.feasible_width_ms > 0.5
     assert not any("no room" in w or "scan-out" in w for w in result.warnings)
     assert result.display_scanout_s is None  # no slope in the sync camera's blends
-    scanned = generate_session(tmp_path / "scan", replace(spec, display_scanout_s=0.016))
+    scanned = generate_session(tmp_path / "scan", replace(SCANNED, display_scanout_s=0.016))
+    unmodelled = run_sync(scanned.session_dir, scanout=False)
+    assert unmodelled.feasible_width_ms < 0.05
+    assert any("no room for one mapping" in w for w in unmodelled.warnings)
+    assert any("updated its rows over" in w for w in unmodelled.warnings)
+    assert _error_ms(unmodelled, scanned) > 4 * unmodelled.uncertainty_ms  # understated
+    assert _error_ms(unmodelled, scanned) > 1.0
     result = run_sync(scanned.session_dir)
-    assert result.feasible_width_ms < 0.05
     said = read_sync(scanned.session_dir)
-    assert any("no room for one mapping" in w for w in said.warnings)
-    assert _error_ms(result, scanned) > 4 * result.uncertainty_ms  # the sd understates it
-    # the sync camera (a global shutter, its exposure known) measures the scan-out
-    assert said.display_scanout_s == pytest.approx(0.016, rel=0.15)
-    assert any("updated its rows over" in w for w in said.warnings)
+    assert said.display_scanout_s == pytest.approx(0.016, rel=0.1)
+    assert _error_ms(result, scanned) < 0.5
+    assert not any("no room" in w or "scan-out" in w for w in said.warnings)
+    assert "scan-out" in said.gopro.exposure_source
+    assert said.gopro.exposure_s == pytest.approx(EXPOSURE_S, rel=0.2)
+    assert said.gopro.readout_s == pytest.approx(READOUT_S, rel=0.2)
