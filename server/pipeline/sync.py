@@ -318,15 +318,12 @@ def align(
         readings = _readings(gp_frames, use_field)
         readings = readings if field_bands else readings.without_bands()
         ratio = sync_exposure.readout_ratio(gp_frames, readings) if rolling else None
-        timing, gp_exposure = (
-            _gopro_timing(gp_frames, readings, ratio, gp_exposure, scanout_s if scanout else None)
-            if rolling
-            else (None, gp_exposure)
-        )
-        blends = sync_exposure.blend_changes(
-            gp_frames, readings, exposure_max_s=gp_exposure[1], timing=timing
-        )
-        gp, gp_exposure = _blend_brackets(pi, blends, gp_exposure, timing)
+        timing = None if ratio is None else sync_exposure.RowTiming(ratio[0])
+        if rolling and scanout and scanout_s is not None and abs(scanout_s) >= SCANOUT_MODEL_S:
+            got = _scanned_brackets(pi, gp_frames, readings, timing, gp_exposure, scanout_s)
+        else:
+            got = _gopro_brackets(pi, gp_frames, readings, timing, gp_exposure)
+        gp, gp_exposure, timing, blends = got
         gp_blended, gp_field = blends.blended, blends.field_changes
         gp_readout = _readout(timing, ratio, gp_exposure[0]) if rolling else (0.0, "not looked for")
     matches, n_seen = _robust_matches(pi, gp)
@@ -371,32 +368,79 @@ def align(
     )
 
 
-def _gopro_timing(
+GoproBrackets = tuple[Changes, Exposure, sync_exposure.RowTiming | None, sync_exposure.BlendChanges]
+
+
+def _gopro_brackets(
+    pi: Changes,
     frames: FrameIds,
     readings: sync_field.FieldReadings,
-    ratio: tuple[float, int] | None,
+    timing: sync_exposure.RowTiming | None,
     exposure: Exposure,
-    scanout_s: float | None,
-) -> tuple[sync_exposure.RowTiming | None, Exposure]:
-    """How the GoPro's rows see a change (None: all at once), and its exposure: on a
-    display that scans out (`scanout_s`, the sync camera's measure), the readout's and the
-    scan-out's terms are fitted apart, and an unknown exposure is the scan-out over its
-    term; otherwise the rows' slope alone (`ratio`) is the readout's."""
-    plain = None if ratio is None else sync_exposure.RowTiming(ratio[0])
-    if scanout_s is None or abs(scanout_s) < SCANOUT_MODEL_S:
-        return plain, exposure
-    known = exposure[0] == exposure[1] > 0
+) -> GoproBrackets:
+    """The GoPro's brackets (`_blend_brackets`) with its rows read as `timing` says (None:
+    all at once), and its exposure; with a rolling shutter the readout prior as e = R / rho."""
+    blends = sync_exposure.blend_changes(frames, readings, exposure[1], timing=timing)
+    prior = None
+    if timing is not None:
+        rho = abs(timing.rho)
+        prior = (min(READOUT_PRIOR_S / rho, exposure[1]), READOUT_PRIOR_SD_S / rho)
+    gp, exposure = _blend_brackets(pi, blends, exposure, prior)
+    return gp, exposure, timing, blends
+
+
+SCAN_ITERATIONS = 4  # exposure, then the bands read at it, until the exposure holds to 1 %
+
+
+def _scanned_brackets(
+    pi: Changes,
+    frames: FrameIds,
+    readings: sync_field.FieldReadings,
+    plain: sync_exposure.RowTiming | None,
+    exposure: Exposure,
+    scanout_s: float,
+) -> GoproBrackets:
+    """`_gopro_brackets` on a display that scans out over `scanout_s` (the sync camera's
+    measure): the GoPro's bands read with the scan-out's term beside the readout's. A known
+    exposure fixes that term; an unknown one is found with the bands' timing along their
+    `ScanLine`: the blends against the sync camera's brackets and the readout prior (through
+    R = alpha e + beta S) give e, the bands are read again at it, until it holds."""
     order = plain.sign if plain else sync_exposure.slope_order(frames, readings)
-    timing = None if not order else sync_exposure.row_timing(
-        frames, readings, order, sigma=scanout_s / exposure[0] if known else None
-    )  # fmt: skip
-    if timing is None or known:
-        return timing or plain, exposure
-    e = scanout_s / timing.sigma if timing.sigma else -1.0
-    if not 0 < e <= exposure[1]:
-        return plain, exposure  # the bands do not show the scan-out: as without it
-    return timing, (e, e, f"estimated from the display's {scanout_s * 1e3:.1f} ms scan-out "
-                          "as the GoPro's rows saw it")  # fmt: skip
+    if not order:
+        return _gopro_brackets(pi, frames, readings, plain, exposure)
+    if exposure[0] == exposure[1] > 0:
+        sigma = scanout_s / exposure[0]
+        timing = sync_exposure.row_timing(frames, readings, order, sigma=sigma) or plain
+        return _gopro_brackets(pi, frames, readings, timing, exposure)
+    line = sync_exposure.scan_line(frames, readings, order, scanout_s)
+    if line is None:  # the bands do not show the scan-out: as without it
+        return _gopro_brackets(pi, frames, readings, plain, exposure)
+    prior = _scan_prior(line)
+    e = prior[0]
+    for _ in range(SCAN_ITERATIONS):
+        blends = sync_exposure.blend_changes(frames, readings, exposure[1], timing=line.at(e))
+        gp, got = _blend_brackets(pi, blends, exposure, prior)
+        held, e = abs(got[0] - e) <= 0.01 * e, got[0]
+        if held:
+            break
+    else:
+        blends = sync_exposure.blend_changes(frames, readings, exposure[1], timing=line.at(e))
+        gp = blends.at(e)
+    source = f"{got[2]}, on the display's {scanout_s * 1e3:.1f} ms scan-out"
+    return gp, (e, e, source), line.at(e), blends
+
+
+def _scan_prior(line: sync_exposure.ScanLine) -> tuple[float, float]:
+    """The GoPro's exposure (mean, sd) before its blends are weighed against the sync
+    camera's: the bands' own along their line, joined by the readout prior's wherever the
+    readout changes with the exposure along it (R = alpha e + beta S)."""
+    means, weights = [line.exposure_s], [line.exposure_sd_s**-2]
+    e_readout = line.exposure_for(READOUT_PRIOR_S)
+    if e_readout is not None and e_readout > 0:
+        means.append(e_readout)
+        weights.append((READOUT_PRIOR_SD_S / abs(line.alpha)) ** -2)
+    w = np.asarray(weights)
+    return float(np.dot(means, w) / w.sum()), float(w.sum() ** -0.5)
 
 
 def _readout(
@@ -422,19 +466,15 @@ def _blend_brackets(
     pi: Changes,
     blends: sync_exposure.BlendChanges,
     exposure: Exposure,
-    timing: sync_exposure.RowTiming | None = None,
+    prior: tuple[float, float] | None = None,
 ) -> tuple[Changes, Exposure]:
     """The GoPro's changes bracketed by its blends (see `sync_exposure`), at its exposure,
-    or, when that is unknown, at the exposure the blends say. With a rolling shutter
-    (`timing`, rho = R / e), the readout prior (READOUT_PRIOR_S) joins the blends' fit
-    as e = R / rho: it decides where the blends alone cannot (a GoPro locked to the display)."""
+    or, when that is unknown, at the exposure the blends say. With a rolling shutter the
+    readout prior (READOUT_PRIOR_S, as an exposure `prior`: mean, sd) joins the blends'
+    fit: it decides where the blends alone cannot (a GoPro locked to the display)."""
     if exposure[0] == exposure[1]:
         return blends.at(exposure[0]), exposure
     longest_s = exposure[1]
-    prior = None
-    if timing is not None:
-        rho = abs(timing.rho)
-        prior = (min(READOUT_PRIOR_S / rho, longest_s), READOUT_PRIOR_SD_S / rho)
     if blends.blended < MIN_BLENDS and prior is None:
         e = longest_s / 2  # the exposure cannot be told from the offset: take the middle
         return blends.at(e), (e, e, f"unknown: {blends.blended} blended changes, half a frame")

@@ -252,6 +252,9 @@ U_STEP = 0.004  # grid of u (in exposures) the bands' chi^2 is evaluated on
 BAND_POINT_SD = 0.02  # error of a change placed by its bands, in exposures (measured: 0.005)
 Y_REF = 0.5  # the screen height a change's time is given at: the canvas's middle
 SCALE_GRID = np.linspace(0.8, 1.25, 46)  # factors a slope fit is refined over (see `_ratio`)
+# the least sd of the exposure a camera's bands give along their `ScanLine`: measured on the
+# generator's sessions with a 16 ms scan-out, they put it 1-17 % above the truth
+LINE_SD = 0.15
 
 
 @dataclass(frozen=True)
@@ -509,6 +512,70 @@ def row_timing(
         return None
     start = RowTiming(rho or 0.0, sigma or 0.0, order)
     return _fit_timing(sloped, start, rho is None, sigma is None)
+
+
+class ScanLine(NamedTuple):
+    """The timings a camera's bands allow on a display that scans out over `scanout_s`, by
+    the camera's exposure e: sigma = S / e and rho = alpha + beta sigma, so its readout
+    R = rho e = alpha e + beta S. The bands tell the slope over the rows (rho - sigma
+    dy/dv) well, but rho and sigma apart only through how far the field's and the marker's
+    pixels of one row are apart on the screen, which a screen square to the camera makes
+    small: so the bands' own e (`exposure_s`, `exposure_sd_s`: where their chi^2 along the
+    line is within 1 of its least) is joined by the blends against the sync camera and a
+    readout prior."""
+
+    alpha: float
+    beta: float
+    scanout_s: float
+    order: int
+    exposure_s: float
+    exposure_sd_s: float
+
+    def at(self, exposure_s: float) -> RowTiming:
+        sigma = self.scanout_s / exposure_s
+        return RowTiming(self.alpha + self.beta * sigma, sigma, self.order)
+
+    def exposure_for(self, readout_s: float) -> float | None:
+        """The exposure at which the camera's readout is `readout_s` (None: the readout
+        does not change with the exposure)."""
+        if abs(self.alpha) < 1e-6:
+            return None
+        return (readout_s - self.beta * self.scanout_s) / self.alpha
+
+
+def scan_line(
+    frames: FrameIds, readings: FieldReadings, order: int, scanout_s: float
+) -> ScanLine | None:
+    """The `ScanLine` through the best (rho, sigma) of the bands (`row_timing`), along the
+    least-squares rho of sigma about it. None: too few sloped frames, or no scan-out seen."""
+    timing = row_timing(frames, readings, order)
+    if timing is None or timing.sigma * scanout_s <= 0:
+        return None
+    sloped = _sloped(frames, readings, order)
+    step = 0.1 * timing.sigma
+    up, down = (_lstsq_rho(sloped, timing.sigma + d) for d in (step, -step))
+    beta = (up - down) / (2 * step)
+    line = ScanLine(timing.rho - beta * timing.sigma, beta, scanout_s, order, 0.0, 0.0)
+    e0 = scanout_s / timing.sigma
+    grid = e0 * np.exp(np.linspace(-1.0, 1.0, 41))  # 5 % steps, e0 / 2.7 to 2.7 e0
+    cost = np.array([sum(_chi2(b, line.at(e)).min() for b in sloped) for e in grid])
+    near = grid[cost <= cost.min() + 1]
+    best = float(grid[int(np.argmin(cost))])
+    return line._replace(
+        exposure_s=best, exposure_sd_s=max(float(np.ptp(near)) / 2, LINE_SD * best)
+    )
+
+
+def _lstsq_rho(sloped: list[Bands], sigma: float) -> float:
+    """The least-squares rho of `sloped` with sigma held (no refinement)."""
+    x, a = [], []
+    for b in sloped:
+        sel = b.blended()
+        v, y = b.v[sel], b.heights[sel].mean(axis=1)
+        x.append(v - v.mean())
+        a.append(b.a[sel] - b.a[sel].mean() + sigma * (y - y.mean()))
+    xs, rhs = np.concatenate(x), np.concatenate(a)
+    return float(np.dot(xs, rhs) / np.dot(xs, xs))
 
 
 def slope_order(frames: FrameIds, readings: FieldReadings) -> int:

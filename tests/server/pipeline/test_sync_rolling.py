@@ -216,8 +216,8 @@ def test_a_displays_scan_out_is_measured_and_modelled(tmp_path):
     """A display that updates its rows top to bottom over 16 ms (an LCD at 60 Hz) changes
     the marker at each screen height at its own time. The sync camera (a global shutter,
     its exposure known) measures that scan-out from its blends; both cameras' bands are
-    then read with it, the GoPro's exposure is the scan-out over what its rows show, and
-    the session aligns within half a millisecond (measured: 0.02 ms, 2.0 ms without). Not modelled, the brackets contradict one
+    then read with it, the GoPro's exposure found along what its rows allow, and the
+    session aligns within half a millisecond. Not modelled, the brackets contradict one
     another, the posterior sd collapses and sync.json says so. The same session on a
     display without scan-out shows none and gets neither warning."""
     plain = generate_session(tmp_path / "plain", SCANNED)
