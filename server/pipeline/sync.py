@@ -9,7 +9,10 @@ the brackets measured from blended frames (and the GoPro's exposure when unknown
 camera's times are first moved to the start of its middle row's exposure from what the
 manifest says they mark (docs/contract.md, "Frame timestamps"); the GoPro's video time is
 mapped to the start of its middle row's exposure (a rolling shutter's readout, measured
-from the blends, is in `CameraSummary.readout_s`).
+from the blends, is in `CameraSummary.readout_s`). A display that updates its rows over a
+while (its scan-out, which the sync camera measures) is modelled in both cameras' rows,
+every change then timed where the canvas's middle row shows it (docs/benchmarks.md,
+"Alignment").
 """
 
 from __future__ import annotations
@@ -779,7 +782,7 @@ def _run(ctx: StageContext) -> str:
 
 STAGE = Stage(
     name="sync",
-    version=6,  # 6: the timing field among the row bands; 5: row bands, readout; 4: ramp
+    version=7,  # 7: display scan-out; 6: the field among the row bands; 5: row bands; 4: ramp
     run=_run,
     inputs=session_inputs,
     outputs=(SYNC_JSON,),

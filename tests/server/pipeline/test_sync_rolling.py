@@ -7,7 +7,13 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from server.pipeline.sync import READOUT_PRIOR_S, read_sync, run_sync
+from server.pipeline.sync import (
+    READOUT_PRIOR_S,
+    READOUT_PRIOR_SD_S,
+    _scan_prior,
+    read_sync,
+    run_sync,
+)
 from server.pipeline.sync_detect import (
     NO_ID,
     detect_gopro,
@@ -18,6 +24,7 @@ from server.pipeline.sync_detect import (
 from server.pipeline.sync_exposure import (
     PURE,
     Bands,
+    ScanLine,
     _field_bands,
     _straddles,
     _until_white,
@@ -239,3 +246,33 @@ def test_a_displays_scan_out_is_measured_and_modelled(tmp_path):
     assert "scan-out" in said.gopro.exposure_source
     assert said.gopro.exposure_s == pytest.approx(EXPOSURE_S, rel=0.2)
     assert said.gopro.readout_s == pytest.approx(READOUT_S, rel=0.2)
+
+
+def test_a_known_exposure_on_a_scanning_display_fixes_the_scan_outs_term(tmp_path):
+    """A GoPro whose file says its shutter (here the comment tag) on the same scanning
+    display: the scan-out's term is the sync camera's scan-out over that exposure, only
+    the readout is fitted, and the session aligns as well as with the exposure found."""
+    spec = replace(SCANNED, display_scanout_s=0.016, gopro_shutter_tagged=True)
+    session = generate_session(tmp_path / "tagged", spec)
+    result = run_sync(session.session_dir)
+    assert result.gopro.exposure_source == "comment tag shutter_s"
+    assert _error_ms(result, session) < 0.5
+    assert result.gopro.readout_s == pytest.approx(READOUT_S, rel=0.1)
+    assert "scan-out apart" in result.gopro.readout_source
+
+
+def test_the_exposure_prior_on_a_scanning_display_joins_the_bands_and_the_readout():
+    """Where the readout does not change with the exposure along the bands' line (alpha 0)
+    the readout prior says nothing and the bands' own exposure stands; where it does, the
+    two are weighed by their sds."""
+    line = ScanLine(0.0, 1.0, 0.016, 1, exposure_s=0.0045, exposure_sd_s=0.0006)
+    assert _scan_prior(line) == pytest.approx((0.0045, 0.0006))
+    # R = alpha e + beta S: alpha -2.5, beta S 0.025, so the prior's 12.5 ms is e = 5 ms,
+    # sd 2.6 / 2.5 ms; weighed against the bands' 4 +- 1 ms
+    line = ScanLine(-2.5, 0.025 / 0.016, 0.016, 1, exposure_s=0.004, exposure_sd_s=0.001)
+    e_readout, sd_readout = 0.005, READOUT_PRIOR_SD_S / 2.5
+    w = np.array([1 / 0.001**2, 1 / sd_readout**2])
+    mean, sd = _scan_prior(line)
+    assert mean == pytest.approx((0.004 * w[0] + e_readout * w[1]) / w.sum())
+    assert 0.004 < mean < 0.005 and sd == pytest.approx(w.sum() ** -0.5)
+    assert line.at(0.004).rho * 0.004 == pytest.approx(-2.5 * 0.004 + 0.025)  # R on the line
