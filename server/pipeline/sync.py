@@ -345,11 +345,13 @@ def align(
             "sync phase"
         )
     width = max(sync_fit.region_extent(matches, fit, estimate_scale, t) for t in (0.0, t_end))
-    phases = phase_offsets(matches.take(fit.inliers), fit.mapping)
+    inliers = matches.take(fit.inliers)
+    phases = phase_offsets(inliers, fit.mapping)
     warnings = (
         refresh_lock_warnings(pi_frames)
         + gopro_lock_warnings(gp_blended, len(gp))
         + phase_disagreement(phases)
+        + unfitted_phase_warnings(len(phase_groups(inliers.a_mid)), len(phases))
         + contradiction_warnings(width * 1e3)
         + scanout_warnings(scanout_s, timing)
     )
@@ -364,7 +366,7 @@ def align(
         warnings=warnings,
         display_scanout_s=scanout_s,
         phases=phases,
-        phase_spread_ms=max(p.offset_ms for p in phases) - min(p.offset_ms for p in phases),
+        phase_spread_ms=phase_spread_ms(phases),
         drift_unknown_error_ms=None if estimate_scale else _drift_unknown_ms(matches, t_end),
         sync_camera=_summary(pi_frames, pi, pi_exposure, pi_field),
         gopro=_summary(gp_frames, gp, gp_exposure, gp_field, gp_readout),
@@ -567,6 +569,22 @@ def contradiction_warnings(feasible_width_ms: float) -> list[str]:
         f"{feasible_width_ms:.2f} ms): the cameras' timing is not what the aligner models "
         "(a display's scan-out, a GoPro rate locked 2:1 to the refresh), so uncertainty_ms "
         "understates the error; record the sync phases on another screen or refresh rate"
+    ]
+
+
+def phase_spread_ms(phases: list[PhaseOffset]) -> float:
+    """Largest minus smallest of the phases' own offsets (0 without any)."""
+    offsets = [p.offset_ms for p in phases]
+    return max(offsets) - min(offsets) if offsets else 0.0
+
+
+def unfitted_phase_warnings(n_phases: int, n_fitted: int) -> list[str]:
+    """A warning when some sync phase's matched changes admit no offset of their own."""
+    if n_fitted >= n_phases:
+        return []
+    return [
+        f"{n_phases - n_fitted} of {n_phases} sync phases could not be fitted on their own: "
+        "their brackets contradict one another, so the phase check could not be made"
     ]
 
 

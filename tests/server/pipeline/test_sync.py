@@ -15,8 +15,10 @@ from server.pipeline.sync import (
     gopro_lock_warnings,
     phase_disagreement,
     phase_offsets,
+    phase_spread_ms,
     refresh_lock_warnings,
     run_sync,
+    unfitted_phase_warnings,
 )
 from server.pipeline.sync_detect import FrameIds, ThumbStore, detect_gopro, detect_sync_camera
 from server.pipeline.sync_exposure import FRACTION_SD, blend_changes
@@ -272,6 +274,26 @@ def test_phase_disagreement_refuses_a_phase_off_the_mapping():
         phase_disagreement(phases)
     warned = phase_offsets(_three_phase_matches(4.0), Mapping(0.0, 1.0))
     assert any("phase disagreement" in w for w in phase_disagreement(warned))
+
+
+def test_a_phase_whose_brackets_contradict_one_another_is_named_not_a_crash():
+    """A phase of changes that admit no offset of their own (here two at once that need
+    offsets 10 ms apart) is left out of the phase check, which says so; the spread is of
+    the phases that could be fitted (none: 0)."""
+    good = _three_phase_matches(0.0)
+    bad = Matches(np.array([100.0, 100.0]), np.array([100.001, 100.001]),
+                  np.array([100.005, 99.995]), np.array([100.006, 99.996]))  # fmt: skip
+    both = Matches(*(np.r_[getattr(good, k), getattr(bad, k)] for k in
+                     ("a_lo", "a_hi", "b_lo", "b_hi")))  # fmt: skip
+    phases = phase_offsets(both, Mapping(0.0, 1.0))
+    assert len(phases) == 3  # the good three; the contradicting one left out
+    assert unfitted_phase_warnings(4, len(phases))[0].startswith("1 of 4 sync phases")
+    assert unfitted_phase_warnings(3, 3) == []
+    assert phase_offsets(bad, Mapping(0.0, 1.0)) == []
+    assert phase_spread_ms([]) == 0.0
+    assert phase_spread_ms(phases) == pytest.approx(
+        max(p.offset_ms for p in phases) - min(p.offset_ms for p in phases)
+    )
 
 
 def test_card_conditions_untagged_gopro_exposure_from_blends(tmp_path):
