@@ -407,45 +407,39 @@ def _scanned_brackets(
 ) -> GoproBrackets:
     """`_gopro_brackets` on a display that scans out over `scanout_s` (the sync camera's
     measure): the GoPro's bands read with the scan-out's term beside the readout's. A known
-    exposure fixes that term; an unknown one is found with the bands' timing along their
-    `ScanLine`: the blends against the sync camera's brackets and the readout prior (through
-    R = alpha e + beta S) give e, the bands are read again at it, until it holds."""
+    exposure fixes that term; an unknown one is found along the bands' `ScanValley`: its
+    chi^2 with the readout prior gives a first e and its sd, the blends against the sync
+    camera's brackets a better one, the bands are read again at it, until it holds."""
     order = plain.sign if plain else sync_exposure.slope_order(frames, readings)
     if not order:
         return _gopro_brackets(pi, frames, readings, plain, exposure)
+    period = _period_s(frames, exposure[1])
     if exposure[0] == exposure[1] > 0:
-        sigma = scanout_s / exposure[0]
-        timing = sync_exposure.row_timing(frames, readings, order, sigma=sigma) or plain
-        return _gopro_brackets(pi, frames, readings, timing, exposure)
-    line = sync_exposure.scan_line(frames, readings, order, scanout_s)
-    if line is None:  # the bands do not show the scan-out: as without it
+        timing = sync_exposure.timing_at(frames, readings, order, scanout_s, exposure[0], period)
+        return _gopro_brackets(pi, frames, readings, timing or plain, exposure)
+    valley = sync_exposure.scan_valley(frames, readings, order, scanout_s, period)
+    if valley is None:  # the bands do not show the scan-out: as without it
         return _gopro_brackets(pi, frames, readings, plain, exposure)
-    prior = _scan_prior(line)
+    prior = valley.exposure((READOUT_PRIOR_S, READOUT_PRIOR_SD_S))
     e = prior[0]
     for _ in range(SCAN_ITERATIONS):
-        blends = sync_exposure.blend_changes(frames, readings, exposure[1], timing=line.at(e))
+        blends = sync_exposure.blend_changes(frames, readings, exposure[1], timing=valley.at(e))
         gp, got = _blend_brackets(pi, blends, exposure, prior)
         held, e = abs(got[0] - e) <= 0.01 * e, got[0]
         if held:
             break
     else:
-        blends = sync_exposure.blend_changes(frames, readings, exposure[1], timing=line.at(e))
+        blends = sync_exposure.blend_changes(frames, readings, exposure[1], timing=valley.at(e))
         gp = blends.at(e)
     source = f"{got[2]}, on the display's {scanout_s * 1e3:.1f} ms scan-out"
-    return gp, (e, e, source), line.at(e), blends
+    return gp, (e, e, source), valley.at(e), blends
 
 
-def _scan_prior(line: sync_exposure.ScanLine) -> tuple[float, float]:
-    """The GoPro's exposure (mean, sd) before its blends are weighed against the sync
-    camera's: the bands' own along their line, joined by the readout prior's wherever the
-    readout changes with the exposure along it (R = alpha e + beta S)."""
-    means, weights = [line.exposure_s], [line.exposure_sd_s**-2]
-    e_readout = line.exposure_for(READOUT_PRIOR_S)
-    if e_readout is not None and e_readout > 0:
-        means.append(e_readout)
-        weights.append((READOUT_PRIOR_SD_S / abs(line.alpha)) ** -2)
-    w = np.asarray(weights)
-    return float(np.dot(means, w) / w.sum()), float(w.sum() ** -0.5)
+def _period_s(frames: FrameIds, longest_s: float) -> float:
+    """The frames' period (their median interval; `longest_s` with too few frames)."""
+    if len(frames.times) < 3:
+        return longest_s
+    return float(np.median(np.diff(frames.times)))
 
 
 def _readout(
@@ -531,14 +525,14 @@ def display_timing(
     frames: FrameIds, readings: sync_field.FieldReadings, exposure_s: float, readout_s: float
 ) -> sync_exposure.RowTiming | None:
     """How the sync camera's rows see a change (its readout over its exposure, known, and
-    the display's scan-out over it, fitted: `sync_exposure.row_timing`), or None when its
+    the display's scan-out over it, fitted: `sync_exposure.scanout_timing`), or None when its
     blends show no slope over its rows (a global shutter on a display that changes at once).
     The scan-out S (top of the canvas to its bottom) is `sigma * exposure_s`."""
     ratio = sync_exposure.readout_ratio(frames, readings)
     if ratio is None or not frames.corners:
         return None
     order = 1 if ratio[0] > 0 else -1
-    return sync_exposure.row_timing(frames, readings, order, rho=readout_s / exposure_s)
+    return sync_exposure.scanout_timing(frames, readings, order, rho=readout_s / exposure_s)
 
 
 def scanout_warnings(

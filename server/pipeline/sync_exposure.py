@@ -30,7 +30,7 @@ from typing import NamedTuple
 
 import numpy as np
 from scipy import sparse
-from scipy.optimize import linprog
+from scipy.optimize import linprog, minimize_scalar
 
 from server.pipeline.sync_detect import NO_ID, FrameIds
 from server.pipeline.sync_field import NO_FIELD, FieldReadings
@@ -252,21 +252,26 @@ U_STEP = 0.004  # grid of u (in exposures) the bands' chi^2 is evaluated on
 BAND_POINT_SD = 0.02  # error of a change placed by its bands, in exposures (measured: 0.005)
 Y_REF = 0.5  # the screen height a change's time is given at: the canvas's middle
 SCALE_GRID = np.linspace(0.8, 1.25, 46)  # factors a slope fit is refined over (see `_ratio`)
-# the least sd of the exposure a camera's bands give along their `ScanLine`: measured on the
-# generator's sessions with a 16 ms scan-out, they put it 1-17 % above the truth
-LINE_SD = 0.15
+# the least sd of the exposure a camera's bands give along their `ScanValley`: measured on
+# the generator's sessions with a 16 ms scan-out, they put it 1-17 % above the truth
+EXPOSURE_SD = 0.15
+VALLEY_POINTS = 25  # exposures a valley is traced at (12 % apart)
+READOUT_POINTS = 17  # readouts tried at each before a bounded search about the best
+SEARCH_U_STEP = 0.02  # the u grid (exposures) a readout search takes chi^2 on
 
 
 @dataclass(frozen=True)
 class Bands:
     """One frame's bands of changed pixels: rows [v0, v1) (fractions of the height about
     the middle, -1/2 .. 1/2), the fraction of the new marker each shows and, per band and
-    row, the screen height its pixels look at (None: all at Y_REF, no corners to tell)."""
+    row, the mean and the sd of the screen heights its pixels look at (a turned screen's
+    row crosses several; None: all at Y_REF, no corners to tell)."""
 
     v0: np.ndarray
     v1: np.ndarray
     a: np.ndarray
     y: np.ndarray | None = None  # (bands, BAND_ROWS)
+    y_sd: np.ndarray | None = None  # (bands, BAND_ROWS)
 
     @property
     def v(self) -> np.ndarray:
@@ -279,12 +284,19 @@ class Bands:
     def blended(self) -> np.ndarray:
         return (self.a >= PURE) & (self.a <= 1 - PURE)
 
+    @property
+    def height_sds(self) -> np.ndarray:
+        return np.zeros((len(self.a), BAND_ROWS)) if self.y_sd is None else self.y_sd
+
     def take(self, k: np.ndarray) -> Bands:
-        return Bands(self.v0[k], self.v1[k], self.a[k], None if self.y is None else self.y[k])
+        y, sd = (None if x is None else x[k] for x in (self.y, self.y_sd))
+        return Bands(self.v0[k], self.v1[k], self.a[k], y, sd)
 
     def plus(self, other: Bands) -> Bands:
         y = None if self.y is None and other.y is None else np.r_[self.heights, other.heights]
-        return Bands(np.r_[self.v0, other.v0], np.r_[self.v1, other.v1], np.r_[self.a, other.a], y)
+        sd = None if y is None else np.r_[self.height_sds, other.height_sds]
+        v0, v1, a = (np.r_[getattr(self, k), getattr(other, k)] for k in ("v0", "v1", "a"))
+        return Bands(v0, v1, a, y, sd)
 
 
 class RowTiming(NamedTuple):
@@ -304,6 +316,13 @@ class RowTiming(NamedTuple):
         sub = (np.arange(BAND_ROWS) + 0.5) / BAND_ROWS
         v = b.v0[:, None] + (b.v1 - b.v0)[:, None] * sub[None, :]
         return self.rho * v - self.sigma * (b.heights - Y_REF)
+
+    def spread(self, b: Bands) -> np.ndarray | None:
+        """(bands, BAND_ROWS): half the span of lateness over each row's pixels, taken as
+        uniform over the screen heights they look at (None: none, without a scan-out)."""
+        if not self.sigma or b.y_sd is None:
+            return None
+        return np.sqrt(3) * abs(self.sigma) * b.y_sd
 
     def scaled(self, k: float, rho: bool = True, sigma: bool = True) -> RowTiming:
         return RowTiming(self.rho * (k if rho else 1), self.sigma * (k if sigma else 1), self.order)
@@ -342,13 +361,13 @@ def _band_fractions(
     dd = np.bincount(band, d[changed] ** 2, minlength=n_bands)
     ok = (count >= BAND_MIN_PX) & (dd > 0)
     v0, v1 = _band_rows(np.flatnonzero(ok), shape[0])
-    y = _row_heights(readings, ref_o, shape, px, d[changed] ** 2, np.flatnonzero(ok))
+    y, y_sd = _row_heights(readings, ref_o, shape, px, d[changed] ** 2, np.flatnonzero(ok))
     field = _field_bands(readings, th, ref_o)
     out = {}
     for j in range(p, q + 1):
         x = pixels(j)
         num = np.bincount(band, (x - old)[changed] * d[changed], minlength=n_bands)
-        out[j] = Bands(v0, v1, np.clip(num[ok] / dd[ok], 0, 1), y)
+        out[j] = Bands(v0, v1, np.clip(num[ok] / dd[ok], 0, 1), y, y_sd)
         if field is not None:
             out[j] = out[j].plus(_until_white(field(th[j]), readout_sign, later=j > p))
     return out
@@ -361,22 +380,24 @@ def _row_heights(
     px: np.ndarray,
     weight: np.ndarray,
     bands: np.ndarray,
-) -> np.ndarray | None:
-    """(bands, BAND_ROWS): the weighted mean screen height of pixels `px` (flat indices of
-    frame `ref`'s thumbnail) in each row of each band (a row without any: the band's
-    mean), or None without the frame's corners."""
+) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """(mean, sd), each (bands, BAND_ROWS), of the weighted screen heights of pixels `px`
+    (flat indices of frame `ref`'s thumbnail) in each row of each band (a row without
+    any: the band's), or (None, None) without the frame's corners."""
     heights = readings.screen_heights(ref, shape)
     if heights is None:
-        return None
-    rows = px // shape[1]
-    w = np.bincount(rows, weight, minlength=shape[0])
-    wy = np.bincount(rows, weight * heights.ravel()[px], minlength=shape[0])
+        return None, None
+    rows, y = px // shape[1], heights.ravel()[px]
     r = bands[:, None] * BAND_ROWS + np.arange(BAND_ROWS)[None, :]
     inside = r < shape[0]
     r = np.minimum(r, shape[0] - 1)
-    w_r, wy_r = np.where(inside, w[r], 0), np.where(inside, wy[r], 0)
-    mean = wy_r.sum(1) / np.maximum(w_r.sum(1), 1e-12)
-    return np.where(w_r > 0, wy_r / np.maximum(w_r, 1e-12), mean[:, None])
+    sums = [np.where(inside, np.bincount(rows, weight * y**k, minlength=shape[0])[r], 0)
+            for k in (0, 1, 2)]  # fmt: skip
+    per_row = [x / np.maximum(sums[0], 1e-12) for x in sums[1:]]
+    per_band = [x.sum(axis=1, keepdims=True) / np.maximum(sums[0].sum(1, keepdims=True), 1e-12)
+                for x in sums[1:]]  # fmt: skip
+    mean, square = (np.where(sums[0] > 0, a, b) for a, b in zip(per_row, per_band, strict=True))
+    return mean, np.sqrt(np.maximum(square - mean**2, 0))
 
 
 def _until_white(b: Bands, readout_sign: int, later: bool) -> Bands:
@@ -426,8 +447,8 @@ def _field_bands(
         return None
     k = np.flatnonzero(ok)
     v0, v1 = _band_rows(k, shape[0])
-    y = _row_heights(readings, ref, shape, idx, np.ones(len(idx)), k)
-    return lambda thumb: Bands(v0, v1, np.clip(light(thumb)[ok], 0, 1), y)
+    y, y_sd = _row_heights(readings, ref, shape, idx, np.ones(len(idx)), k)
+    return lambda thumb: Bands(v0, v1, np.clip(light(thumb)[ok], 0, 1), y, y_sd)
 
 
 def _slope(b: Bands) -> float | None:
@@ -444,7 +465,7 @@ def readout_ratio(frames: FrameIds, readings: FieldReadings = NO_FIELD) -> tuple
     """(rho = R / e, frames it was measured in) from the slope of the blend fraction over the
     rows of every frame that shows a change inside the exposure of several bands, or None
     when the frames show no such slope (a global shutter, or no blends at all). With a
-    display's scan-out the slope is rho - sigma dy/dv (`row_timing` tells them apart)."""
+    display's scan-out the slope is rho - sigma dy/dv (`ScanValley`)."""
     if frames.thumbs is None:
         return None
     marker = _ratio(frames, readings.without_bands(), 1)
@@ -484,98 +505,117 @@ def _ratio(frames: FrameIds, readings: FieldReadings, sign: int) -> tuple[float,
     return _refined(sloped, RowTiming(rho)).rho, len(x)
 
 
-def _refined(
-    sloped: list[Bands], timing: RowTiming, rho: bool = True, sigma: bool = True
-) -> RowTiming:
-    """`timing` with its free terms scaled by the SCALE_GRID factor that fits every band of
-    `sloped` best, each frame at its own change time."""
-    grid = [timing.scaled(k, rho, sigma) for k in SCALE_GRID]
+def _refined(sloped: list[Bands], timing: RowTiming, rho: bool = True) -> RowTiming:
+    """`timing` with its rho (`rho`) or its sigma scaled by the SCALE_GRID factor that fits
+    every band of `sloped` best, each frame at its own change time."""
+    grid = [timing.scaled(k, rho, not rho) for k in SCALE_GRID]
     cost = [sum(_chi2(b, t).min() for b in sloped) for t in grid]
     return grid[int(np.argmin(cost))]
 
 
-def row_timing(
-    frames: FrameIds,
-    readings: FieldReadings,
-    order: int,
-    rho: float | None = None,
-    sigma: float | None = None,
+def scanout_timing(
+    frames: FrameIds, readings: FieldReadings, order: int, rho: float
 ) -> RowTiming | None:
-    """The (rho, sigma) that fit the bands of the frames around each change (the rows
-    seeing a change in `order`, `slope_order`), the one given held (`rho`: a camera whose
-    readout and exposure are known; `sigma`: the scan-out over a known exposure), both
-    free when neither is: least squares over every sloped frame's blended bands with one
-    intercept per frame (the change's own u), then refined as `_ratio` refines rho, then
-    each free term on its own. None: too few sloped frames."""
+    """The sigma (the display's scan-out over the exposure) that fits the bands of the frames
+    around each change (rows seeing a change in `order`) of a camera whose readout and
+    exposure are known (`rho`): least squares over every sloped frame's blended bands with
+    one intercept per frame (the change's own u), then refined as `_ratio` refines rho.
+    None: too few sloped frames."""
     sloped = _sloped(frames, readings, order)
     if len(sloped) < MIN_SLOPE_FRAMES:
         return None
-    start = RowTiming(rho or 0.0, sigma or 0.0, order)
-    return _fit_timing(sloped, start, rho is None, sigma is None)
-
-
-class ScanLine(NamedTuple):
-    """The timings a camera's bands allow on a display that scans out over `scanout_s`, by
-    the camera's exposure e: sigma = S / e and rho = alpha + beta sigma, so its readout
-    R = rho e = alpha e + beta S. The bands tell the slope over the rows (rho - sigma
-    dy/dv) well, but rho and sigma apart only through how far the field's and the marker's
-    pixels of one row are apart on the screen, which a screen square to the camera makes
-    small: so the bands' own e (`exposure_s`, `exposure_sd_s`: where their chi^2 along the
-    line is within 1 of its least) is joined by the blends against the sync camera and a
-    readout prior."""
-
-    alpha: float
-    beta: float
-    scanout_s: float
-    order: int
-    exposure_s: float
-    exposure_sd_s: float
-
-    def at(self, exposure_s: float) -> RowTiming:
-        sigma = self.scanout_s / exposure_s
-        return RowTiming(self.alpha + self.beta * sigma, sigma, self.order)
-
-    def exposure_for(self, readout_s: float) -> float | None:
-        """The exposure at which the camera's readout is `readout_s` (None: the readout
-        does not change with the exposure)."""
-        if abs(self.alpha) < 1e-6:
-            return None
-        return (readout_s - self.beta * self.scanout_s) / self.alpha
-
-
-def scan_line(
-    frames: FrameIds, readings: FieldReadings, order: int, scanout_s: float
-) -> ScanLine | None:
-    """The `ScanLine` through the best (rho, sigma) of the bands (`row_timing`), along the
-    least-squares rho of sigma about it. None: too few sloped frames, or no scan-out seen."""
-    timing = row_timing(frames, readings, order)
-    if timing is None or timing.sigma * scanout_s <= 0:
-        return None
-    sloped = _sloped(frames, readings, order)
-    step = 0.1 * timing.sigma
-    up, down = (_lstsq_rho(sloped, timing.sigma + d) for d in (step, -step))
-    beta = (up - down) / (2 * step)
-    line = ScanLine(timing.rho - beta * timing.sigma, beta, scanout_s, order, 0.0, 0.0)
-    e0 = scanout_s / timing.sigma
-    grid = e0 * np.exp(np.linspace(-1.0, 1.0, 41))  # 5 % steps, e0 / 2.7 to 2.7 e0
-    cost = np.array([sum(_chi2(b, line.at(e)).min() for b in sloped) for e in grid])
-    near = grid[cost <= cost.min() + 1]
-    best = float(grid[int(np.argmin(cost))])
-    return line._replace(
-        exposure_s=best, exposure_sd_s=max(float(np.ptp(near)) / 2, LINE_SD * best)
-    )
-
-
-def _lstsq_rho(sloped: list[Bands], sigma: float) -> float:
-    """The least-squares rho of `sloped` with sigma held (no refinement)."""
     x, a = [], []
-    for b in sloped:
+    for b in sloped:  # a = 1 - u + rho v - sigma (y - Y_REF), about each frame's means
         sel = b.blended()
         v, y = b.v[sel], b.heights[sel].mean(axis=1)
-        x.append(v - v.mean())
-        a.append(b.a[sel] - b.a[sel].mean() + sigma * (y - y.mean()))
+        x.append(y.mean() - y)
+        a.append(b.a[sel] - b.a[sel].mean() - rho * (v - v.mean()))
     xs, rhs = np.concatenate(x), np.concatenate(a)
-    return float(np.dot(xs, rhs) / np.dot(xs, xs))
+    sigma = float(np.dot(xs, rhs) / np.dot(xs, xs)) if np.dot(xs, xs) > 0 else 0.0
+    return _refined(sloped, RowTiming(rho, sigma, order), rho=False)
+
+
+class ScanValley(NamedTuple):
+    """The readout that fits a camera's bands best at each exposure, on a display that
+    scans out over `scanout_s` (rho = R / e, sigma = S / e), and their chi^2 there. The
+    bands tell the slope over the rows, (R - S dy/dv) / e, well, but R and e apart only
+    through how far the field's and the marker's pixels of one row are apart on the
+    screen, which a screen square to the camera makes small: the chi^2 is low along a
+    valley, and where on it e lies is left to a readout prior and the blends against the
+    sync camera (`sync._scanned_brackets`)."""
+
+    exposures: np.ndarray  # increasing
+    readouts: np.ndarray
+    cost: np.ndarray
+    scanout_s: float
+    order: int
+
+    def at(self, exposure_s: float) -> RowTiming:
+        r = float(np.interp(exposure_s, self.exposures, self.readouts))
+        return RowTiming(r / exposure_s, self.scanout_s / exposure_s, self.order)
+
+    def exposure(self, readout_prior: tuple[float, float] | None) -> tuple[float, float]:
+        """(mean, sd) of the exposure: where the chi^2, plus the readout prior's (mean,
+        sd) when given, is least; sd half the span within 1 of that (at least
+        EXPOSURE_SD of it)."""
+        cost = self.cost.copy()
+        if readout_prior is not None:
+            cost += ((self.readouts - readout_prior[0]) / readout_prior[1]) ** 2
+        k = int(np.argmin(cost))
+        near = self.exposures[cost <= cost[k] + 1]
+        e = float(self.exposures[k])
+        return e, max(float(np.ptp(near)) / 2, EXPOSURE_SD * e)
+
+
+def scan_valley(
+    frames: FrameIds, readings: FieldReadings, order: int, scanout_s: float, period_s: float
+) -> ScanValley | None:
+    """The `ScanValley` of a camera with a frame period `period_s` (its exposures from a
+    sixteenth of it to all of it, its readouts within one period either way). None: too
+    few sloped frames."""
+    sloped = _sloped(frames, readings, order)
+    if len(sloped) < MIN_SLOPE_FRAMES:
+        return None
+    exposures = period_s * np.geomspace(1 / 16, 1, VALLEY_POINTS)
+    best = [_best_readout(sloped, e, scanout_s, order, period_s) for e in exposures]
+    readouts, cost = (np.array(x) for x in zip(*best, strict=True))
+    return ScanValley(exposures, readouts, cost, scanout_s, order)
+
+
+def timing_at(
+    frames: FrameIds,
+    readings: FieldReadings,
+    order: int,
+    scanout_s: float,
+    exposure_s: float,
+    period_s: float,
+) -> RowTiming | None:
+    """The timing of a camera whose exposure is known on a display that scans out: the
+    readout that fits its bands best at that exposure (None: too few sloped frames)."""
+    sloped = _sloped(frames, readings, order)
+    if len(sloped) < MIN_SLOPE_FRAMES:
+        return None
+    readout, _ = _best_readout(sloped, exposure_s, scanout_s, order, period_s)
+    return RowTiming(readout / exposure_s, scanout_s / exposure_s, order)
+
+
+def _best_readout(
+    sloped: list[Bands], exposure_s: float, scanout_s: float, order: int, period_s: float
+) -> tuple[float, float]:
+    """(readout, chi^2) that fit `sloped` best at `exposure_s`: a grid of READOUT_POINTS
+    over [-period, period], then a bounded search about its best."""
+
+    def cost(readout: float) -> float:
+        t = RowTiming(readout / exposure_s, scanout_s / exposure_s, order)
+        return float(sum(_chi2(b, t, SEARCH_U_STEP).min() for b in sloped))
+
+    grid = np.linspace(-period_s, period_s, READOUT_POINTS)
+    costs = [cost(r) for r in grid]
+    k = int(np.argmin(costs))
+    step = float(grid[1] - grid[0])
+    res = minimize_scalar(cost, bounds=(grid[k] - step, grid[k] + step), method="bounded",
+                          options={"xatol": 1e-5})  # fmt: skip
+    return (float(res.x), float(res.fun)) if res.fun < costs[k] else (float(grid[k]), costs[k])
 
 
 def slope_order(frames: FrameIds, readings: FieldReadings) -> int:
@@ -590,33 +630,22 @@ def slope_order(frames: FrameIds, readings: FieldReadings) -> int:
     return 1 if np.median(slopes) > 0 else -1
 
 
-def _fit_timing(sloped: list[Bands], start: RowTiming, rho: bool, sigma: bool) -> RowTiming:
-    """`row_timing` of `sloped` with the terms `rho`, `sigma` free, the others `start`'s."""
-    x, a = [], []
-    for b in sloped:  # a = 1 - u + rho v - sigma (y - Y_REF), about each frame's means
-        sel = b.blended()
-        v, y = b.v[sel], b.heights[sel].mean(axis=1)
-        x.append(np.column_stack([v - v.mean(), y.mean() - y]))
-        a.append(b.a[sel] - b.a[sel].mean())
-    xs, rhs = np.concatenate(x), np.concatenate(a)
-    free = np.array([rho, sigma])
-    params = np.array([start.rho, start.sigma])
-    rhs = rhs - xs[:, ~free] @ params[~free]
-    params[free] = np.linalg.lstsq(xs[:, free], rhs, rcond=None)[0]
-    timing = _refined(sloped, RowTiming(float(params[0]), float(params[1]), start.order), rho,
-                      sigma)  # fmt: skip
-    if rho and sigma:  # the joint scale, then each term on its own
-        timing = _refined(sloped, _refined(sloped, timing, sigma=False), rho=False)
-    return timing
-
-
 def _band_model(b: Bands, timing: RowTiming, u: np.ndarray) -> np.ndarray:
     """Fraction of the new marker each band shows (bands x u) for a change at u."""
-    late = timing.lateness(b)
-    return np.clip(1 + late[:, :, None] - u[None, None, :], 0, 1).mean(axis=1)
+    x = 1 + timing.lateness(b)[:, :, None] - u[None, None, :]
+    half = timing.spread(b)
+    if half is None:
+        return np.clip(x, 0, 1).mean(axis=1)
+    h = np.maximum(half, 1e-6)[:, :, None]  # the row's mean over its pixels' lateness
+    return ((_clip_integral(x + h) - _clip_integral(x - h)) / (2 * h)).mean(axis=1)
 
 
-def _u_grid(b: Bands, timing: RowTiming) -> np.ndarray:
+def _clip_integral(x: np.ndarray) -> np.ndarray:
+    """The integral of clip(t, 0, 1) from -inf to x."""
+    return np.clip(x, 0, 1) ** 2 / 2 + np.maximum(x - 1, 0)
+
+
+def _u_grid(b: Bands, timing: RowTiming, step: float = U_STEP) -> np.ndarray:
     """Change times u (exposures after the middle row's start) from before the first band's
     window to after the last one's."""
     scan = timing.sigma * (b.heights - Y_REF)
@@ -624,12 +653,12 @@ def _u_grid(b: Bands, timing: RowTiming) -> np.ndarray:
         float(np.min(timing.rho * b.v0 - scan.max(axis=1, initial=-np.inf))) - 0.5,
         1 + float(np.max(timing.rho * b.v1 - scan.min(axis=1, initial=np.inf))) + 0.5,
     )
-    return np.arange(ends[0], ends[1] + U_STEP, U_STEP)
+    return np.arange(ends[0], ends[1] + step, step)
 
 
-def _chi2(b: Bands, timing: RowTiming) -> np.ndarray:
+def _chi2(b: Bands, timing: RowTiming, step: float = U_STEP) -> np.ndarray:
     """chi^2 of the bands' fractions against a change at each u of `_u_grid`."""
-    model = _band_model(b, timing, _u_grid(b, timing))
+    model = _band_model(b, timing, _u_grid(b, timing, step))
     return np.sum(((b.a[:, None] - model) / BAND_SD) ** 2, axis=0)
 
 

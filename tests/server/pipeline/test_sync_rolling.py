@@ -10,7 +10,6 @@ import pytest
 from server.pipeline.sync import (
     READOUT_PRIOR_S,
     READOUT_PRIOR_SD_S,
-    _scan_prior,
     read_sync,
     run_sync,
 )
@@ -22,9 +21,10 @@ from server.pipeline.sync_detect import (
     thumbnail,
 )
 from server.pipeline.sync_exposure import (
+    EXPOSURE_SD,
     PURE,
     Bands,
-    ScanLine,
+    ScanValley,
     _field_bands,
     _straddles,
     _until_white,
@@ -261,18 +261,21 @@ def test_a_known_exposure_on_a_scanning_display_fixes_the_scan_outs_term(tmp_pat
     assert "scan-out apart" in result.gopro.readout_source
 
 
-def test_the_exposure_prior_on_a_scanning_display_joins_the_bands_and_the_readout():
-    """Where the readout does not change with the exposure along the bands' line (alpha 0)
-    the readout prior says nothing and the bands' own exposure stands; where it does, the
-    two are weighed by their sds."""
-    line = ScanLine(0.0, 1.0, 0.016, 1, exposure_s=0.0045, exposure_sd_s=0.0006)
-    assert _scan_prior(line) == pytest.approx((0.0045, 0.0006))
-    # R = alpha e + beta S: alpha -2.5, beta S 0.025, so the prior's 12.5 ms is e = 5 ms,
-    # sd 2.6 / 2.5 ms; weighed against the bands' 4 +- 1 ms
-    line = ScanLine(-2.5, 0.025 / 0.016, 0.016, 1, exposure_s=0.004, exposure_sd_s=0.001)
-    e_readout, sd_readout = 0.005, READOUT_PRIOR_SD_S / 2.5
-    w = np.array([1 / 0.001**2, 1 / sd_readout**2])
-    mean, sd = _scan_prior(line)
-    assert mean == pytest.approx((0.004 * w[0] + e_readout * w[1]) / w.sum())
-    assert 0.004 < mean < 0.005 and sd == pytest.approx(w.sum() ** -0.5)
-    assert line.at(0.004).rho * 0.004 == pytest.approx(-2.5 * 0.004 + 0.025)  # R on the line
+def test_the_exposure_a_scan_valley_gives_weighs_its_chi2_and_the_readout_prior():
+    """Along a valley whose chi^2 is flat (a screen square to the camera) the readout prior
+    picks the exposure whose readout it expects, with an sd as wide as the prior allows;
+    where the chi^2 has a clear least, that stands against the prior."""
+    e = np.geomspace(0.002, 0.008, 25)
+    readouts = 0.025 - 2.5 * e  # R = 25 ms - 2.5 e along it: 12.5 ms at e = 5 ms
+    flat = ScanValley(e, readouts, np.zeros(len(e)), 0.016, 1)
+    mean, sd = flat.exposure((READOUT_PRIOR_S, READOUT_PRIOR_SD_S))
+    assert mean == pytest.approx(0.005, rel=0.03)
+    # within 1 of the least: readouts within one prior sd, exposures 2.6 / 2.5 ms either way
+    assert sd == pytest.approx(READOUT_PRIOR_SD_S / 2.5, rel=0.1)
+    sharp = ScanValley(e, readouts, 1e4 * np.log(e / 0.004) ** 2, 0.016, 1)
+    mean, sd = sharp.exposure((READOUT_PRIOR_S, READOUT_PRIOR_SD_S))
+    assert mean == pytest.approx(0.004, rel=0.03)
+    assert sd == pytest.approx(EXPOSURE_SD * mean)  # the floor: the bands' bias measured
+    timing = flat.at(0.004)  # the readout read off the valley, the scan-out over e
+    assert timing.rho * 0.004 == pytest.approx(0.025 - 2.5 * 0.004, rel=1e-3)
+    assert timing.sigma == pytest.approx(0.016 / 0.004)
