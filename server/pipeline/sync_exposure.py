@@ -237,8 +237,9 @@ def blend_changes(
 # y shows clip(1 + rho v - sigma (y - Y_REF) - u, 0, 1), sigma = S / e (`RowTiming`).
 # Each band carries the screen heights its rows look at (through the frame's marker
 # corners); a turned screen puts the marker's and the field's pixels of one row at
-# different heights, which tells sigma from rho. The sync camera (its exposure and
-# readout known) measures S; the GoPro's exposure is then S / sigma.
+# different heights, which tells sigma from rho, weakly. The sync camera (its exposure
+# and readout known) measures S (`scanout_timing`); the GoPro's readout and exposure are
+# searched along the valley its bands allow (`ScanValley`).
 
 BAND_ROWS = 3  # thumbnail rows per band (1/40 of a 4:3 thumbnail's height)
 BAND_MIN_PX = 12  # changed pixels a band needs to be read
@@ -252,8 +253,8 @@ U_STEP = 0.004  # grid of u (in exposures) the bands' chi^2 is evaluated on
 BAND_POINT_SD = 0.02  # error of a change placed by its bands, in exposures (measured: 0.005)
 Y_REF = 0.5  # the screen height a change's time is given at: the canvas's middle
 SCALE_GRID = np.linspace(0.8, 1.25, 46)  # factors a slope fit is refined over (see `_ratio`)
-# the least sd of the exposure a camera's bands give along their `ScanValley`: measured on
-# the generator's sessions with a 16 ms scan-out, they put it 1-17 % above the truth
+# the least sd of the exposure a camera's bands give along their `ScanValley`: on the
+# generator's sessions with a 16 ms scan-out the exposure found is 9 % low to 18 % high
 EXPOSURE_SD = 0.15
 VALLEY_POINTS = 25  # exposures a valley is traced at (12 % apart)
 READOUT_POINTS = 17  # readouts tried at each before a bounded search about the best
