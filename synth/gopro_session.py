@@ -264,7 +264,8 @@ def gopro_frames(
     scanout_s: float = 0.0,
     fill: tuple[float, float] = SCREEN_FILL,
 ) -> Iterator[tuple[int, np.ndarray]]:
-    """(index, image) of GoPro frames whose session time is in one of `keep` (all if None).
+    """(index, image) of GoPro frames whose session time is in one of `keep` (all if None),
+    and the first frame always (a clip's time starts at its first frame, as a GoPro's does).
 
     Away from the sync phases (0.3 s margin) `scene`, if given, draws the frame instead.
     Without `field` the screen shows no timing field (the page before it had one).
@@ -276,7 +277,7 @@ def gopro_frames(
     rate = float(video_rate(fps))
     for i in range(n_frames):
         t0 = clock.session_ns(i / rate)
-        if keep is not None and not any(a <= t0 < b for a, b in keep):
+        if keep is not None and i and not any(a <= t0 < b for a, b in keep):
             continue
         if scene is not None and not any(a <= t0 < b for a, b in phases):
             yield i, scene(t0)

@@ -299,13 +299,15 @@ def align(
     ref_ns = int(pi_frames.times[0])
     pi_s = (pi_frames.times - ref_ns).astype(np.float64) * 1e-9
     pi = sync_fit.extract_changes(pi_s, pi_frames.ids, pi_exposure[:2])
-    pi_field, scanout_s = 0, None
+    pi_field, scanout_s, modelled_s = 0, None, None  # the scan-out seen, and modelled
     if pi_frames.thumbs is not None and pi_exposure[0] == pi_exposure[1] > 0:
         frames = replace(pi_frames, times=pi_s)
         readings = _readings(frames, use_field)
         pi_timing = display_timing(frames, readings, pi_exposure[0], pi_readout_s)
         scanout_s = None if pi_timing is None else pi_timing.sigma * pi_exposure[0]
-        if not scanout or scanout_s is None or abs(scanout_s) < SCANOUT_MODEL_S:
+        if scanout and scanout_s is not None and abs(scanout_s) >= SCANOUT_MODEL_S:
+            modelled_s = scanout_s
+        else:
             pi_timing = None  # the display changes all at once, as the global model has it
         blends = sync_exposure.blend_changes(
             frames, readings, exposure_max_s=pi_exposure[1], timing=pi_timing
@@ -322,8 +324,8 @@ def align(
         readings = readings if field_bands else readings.without_bands()
         ratio = sync_exposure.readout_ratio(gp_frames, readings) if rolling else None
         timing = None if ratio is None else sync_exposure.RowTiming(ratio[0])
-        if rolling and scanout and scanout_s is not None and abs(scanout_s) >= SCANOUT_MODEL_S:
-            got = _scanned_brackets(pi, gp_frames, readings, timing, gp_exposure, scanout_s)
+        if rolling and modelled_s is not None:
+            got = _scanned_brackets(pi, gp_frames, readings, timing, gp_exposure, modelled_s)
         else:
             got = _gopro_brackets(pi, gp_frames, readings, timing, gp_exposure)
         gp, gp_exposure, timing, blends = got

@@ -325,9 +325,6 @@ class RowTiming(NamedTuple):
             return None
         return np.sqrt(3) * abs(self.sigma) * b.y_sd
 
-    def scaled(self, k: float, rho: bool = True, sigma: bool = True) -> RowTiming:
-        return RowTiming(self.rho * (k if rho else 1), self.sigma * (k if sigma else 1), self.order)
-
 
 def _band_fractions(
     frames: FrameIds,
@@ -509,7 +506,8 @@ def _ratio(frames: FrameIds, readings: FieldReadings, sign: int) -> tuple[float,
 def _refined(sloped: list[Bands], timing: RowTiming, rho: bool = True) -> RowTiming:
     """`timing` with its rho (`rho`) or its sigma scaled by the SCALE_GRID factor that fits
     every band of `sloped` best, each frame at its own change time."""
-    grid = [timing.scaled(k, rho, not rho) for k in SCALE_GRID]
+    grid = [timing._replace(rho=timing.rho * k) if rho else timing._replace(sigma=timing.sigma * k)
+            for k in SCALE_GRID]  # fmt: skip
     cost = [sum(_chi2(b, t).min() for b in sloped) for t in grid]
     return grid[int(np.argmin(cost))]
 

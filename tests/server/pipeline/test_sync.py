@@ -25,11 +25,14 @@ from server.pipeline.sync_exposure import FRACTION_SD, blend_changes
 from server.pipeline.sync_field import read_field
 from server.pipeline.sync_fit import Mapping, Matches
 from server.pipeline.video import probe_chapters, session_gopro_files
+from shared.sync_markers import MarkerSchedule, SyncScreen
 from shared.topics import SYNC_IMAGE
 from synth.gopro_session import (
+    GoproClock,
     RefreshedScreen,
     SessionSpec,
     generate_session,
+    gopro_frames,
     render_gopro_clip,
 )
 
@@ -225,6 +228,20 @@ def test_render_gopro_clip_has_the_clock_it_was_given(tmp_path, one_phase):
     t = np.array([0.0, 10.0])
     truth = offset_ns + (1 + 60e-6) * t * 1e9
     assert np.abs(np.asarray(result.session_ns(t)) - truth).max() / 1e6 < MAX_ERROR_MS
+
+
+def test_a_clip_rendered_in_its_phases_alone_still_starts_at_its_first_frame():
+    """The generator renders only the frames in the sync phases; the first frame is always
+    written, so that the clip's time starts where the GoPro's clock does (a reader takes
+    video time from the first frame: skipping it moved a session that started with its
+    sync phase 200 ms off its truth)."""
+    screen = SyncScreen(((1_000_000_000, MarkerSchedule.generate(1.0, 3)),))
+    kept = [(900_000_000, 1_100_000_000)]
+    frames = gopro_frames(screen, GoproClock(0, 0.0), 120, size=(64, 48), fps=59.94,
+                          exposure_s=1 / 240, seed=0, keep=kept)  # fmt: skip
+    index = [i for i, _ in frames]
+    assert index[0] == 0
+    assert index[1:] == [i for i in range(1, 120) if 0.9 <= i / (60000 / 1001) < 1.1]
 
 
 def test_keyframe_scan_finds_every_marker_frame_dense_decoding_finds(two_phase):
