@@ -317,8 +317,8 @@ def align(
     _require_phase(pi_frames, gp_frames, pi, gp)
     gp_readout, gp_blended, gp_field, timing = None, None, 0, None
     if gp_frames.thumbs is not None:
-        if gp_exposure[0] != gp_exposure[1] and len(gp_frames.times) > 2:
-            period = float(np.median(np.diff(gp_frames.times)))  # the clip may have gaps
+        if gp_exposure[0] != gp_exposure[1]:  # no longer than a frame (the clip may have gaps)
+            period = _period_s(gp_frames, gp_exposure[1])
             gp_exposure = (0.0, min(gp_exposure[1], period), gp_exposure[2])
         readings = _readings(gp_frames, use_field)
         readings = readings if field_bands else readings.without_bands()

@@ -56,33 +56,33 @@ class FieldReadings:
     def field_mask(self, j: int, shape: tuple[int, int]) -> np.ndarray | None:
         """True outside the timing field (with half a module around it) in frame j's
         thumbnail: the marker's blend is measured there, the field changing on its own."""
-        c = self.corners.get(j)
-        if c is None:
+        poly = self._field_polygon(j, 0.5)
+        if poly is None:
             return None
-        h = cv2.getPerspectiveTransform(_SQUARE, c.astype(np.float32))
-        x0, y0, x1, y1 = FIELD_BOX
-        box = np.array([[[x0 - 0.5, y0 - 0.5], [x1 + 0.5, y0 - 0.5], [x1 + 0.5, y1 + 0.5],
-                         [x0 - 0.5, y1 + 0.5]]], np.float32)  # fmt: skip
-        poly = cv2.perspectiveTransform(box, h)[0]
         mask = np.ones(shape, np.uint8)
-        cv2.fillConvexPoly(mask, np.round(poly).astype(np.int32), 0)
+        cv2.fillConvexPoly(mask, poly, 0)
         return mask.astype(bool)
 
     def field_interior(self, j: int, shape: tuple[int, int]) -> np.ndarray | None:
         """True on the timing field's pixels (MARGIN in from its edges) in frame j's
         thumbnail, or None without its corners or its ramp (the field is read in light)."""
-        c = self.corners.get(j)
-        if c is None or j not in self.knots:
+        poly = self._field_polygon(j, -MARGIN) if j in self.knots else None
+        if poly is None:
             return None
-        h = cv2.getPerspectiveTransform(_SQUARE, c.astype(np.float32))
-        x0, y0, x1, y1 = FIELD_BOX
-        box = np.array([[[x0 + MARGIN, y0 + MARGIN], [x1 - MARGIN, y0 + MARGIN],
-                         [x1 - MARGIN, y1 - MARGIN], [x0 + MARGIN, y1 - MARGIN]]],
-                       np.float32)  # fmt: skip
-        poly = cv2.perspectiveTransform(box, h)[0]
         mask = np.zeros(shape, np.uint8)
-        cv2.fillConvexPoly(mask, np.round(poly).astype(np.int32), 1)
+        cv2.fillConvexPoly(mask, poly, 1)
         return mask.astype(bool)
+
+    def _field_polygon(self, j: int, grow: float) -> np.ndarray | None:
+        """The timing field's corners in frame j's thumbnail (pixels), its box grown by
+        `grow` modules each side (negative: shrunk), or None without the frame's corners."""
+        c = self.corners.get(j)
+        if c is None:
+            return None
+        x0, y0, x1, y1 = FIELD_BOX
+        box = np.array([[[x0 - grow, y0 - grow], [x1 + grow, y0 - grow], [x1 + grow, y1 + grow],
+                         [x0 - grow, y1 + grow]]], np.float32)  # fmt: skip
+        return np.round(cv2.perspectiveTransform(box, _homography(c))[0]).astype(np.int32)
 
     def screen_heights(self, j: int, shape: tuple[int, int]) -> np.ndarray | None:
         """Per pixel of frame j's thumbnail, the height on the screen's canvas it looks at
@@ -91,9 +91,10 @@ class FieldReadings:
         c = self.corners.get(j)
         if c is None:
             return None
-        to_modules = np.linalg.inv(cv2.getPerspectiveTransform(_SQUARE, c.astype(np.float32)))
         ys, xs = np.mgrid[0 : shape[0], 0 : shape[1]].astype(np.float32)
-        pts = cv2.perspectiveTransform(np.stack([xs, ys], -1).reshape(1, -1, 2), to_modules)
+        pts = cv2.perspectiveTransform(
+            np.stack([xs, ys], -1).reshape(1, -1, 2), np.linalg.inv(_homography(c))
+        )
         return ((pts[0, :, 1] - SCREEN_ORIGIN[1]) / SCREEN_MODULES[1]).reshape(shape)
 
     def linearize(self, j: int, image: np.ndarray) -> np.ndarray:
@@ -108,7 +109,7 @@ NO_FIELD = FieldReadings({}, {}, {})
 
 def _grid(thumb: np.ndarray, corners: np.ndarray) -> np.ndarray:
     """The thumbnail resampled onto the screen's module grid (SAMPLE_PX per module)."""
-    h = cv2.getPerspectiveTransform(_SQUARE, corners.astype(np.float32))
+    h = _homography(corners)
     ox, oy = SCREEN_ORIGIN
     to_grid = np.array([[SAMPLE_PX, 0, -ox * SAMPLE_PX], [0, SAMPLE_PX, -oy * SAMPLE_PX],
                         [0, 0, 1]], np.float64)  # fmt: skip
@@ -117,6 +118,11 @@ def _grid(thumb: np.ndarray, corners: np.ndarray) -> np.ndarray:
     return cv2.warpPerspective(
         thumb.astype(np.float32), m, size, flags=cv2.INTER_LINEAR, borderValue=np.nan
     )
+
+
+def _homography(corners: np.ndarray) -> np.ndarray:
+    """Marker modules -> thumbnail pixels, from the marker's four corners."""
+    return cv2.getPerspectiveTransform(_SQUARE, corners.astype(np.float32))
 
 
 def _mean(grid: np.ndarray, box: tuple[float, float, float, float]) -> float:
